@@ -1,0 +1,289 @@
+//! Wire messages of the skill, tracker and grounder protocols (PROTOCOL.md, "Skill",
+//! "Tracker", "Grounder"). The skill is a long-running action: goal -> feedback... ->
+//! result, cancellable by goal id.
+
+use serde::{Deserialize, Serialize};
+
+use crate::camera::Intrinsics;
+use crate::geometry::{Box2, OrientedBox3, PixelPoint};
+use crate::wire::RobotState;
+
+/// Target roles a skill goal may use.
+pub const ROLES: [&str; 2] = ["object", "destination"];
+
+/// Which frame a target's pixels belong to.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FrameRef {
+    /// Camera name (`front`).
+    pub camera: String,
+    /// The frame's sequence number, when the selection was made on a known frame.
+    #[serde(default)]
+    pub seq: Option<u64>,
+}
+
+/// One target of a goal: a role, a label, and points or a box in a named frame.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SkillTarget {
+    /// `object` or `destination`.
+    pub role: String,
+    /// What the target is, in words ("the red block").
+    #[serde(default)]
+    pub label: String,
+    pub frame: FrameRef,
+    #[serde(default)]
+    pub points: Vec<PixelPoint>,
+    #[serde(default, rename = "box")]
+    pub box_2d: Option<Box2>,
+}
+
+/// Limits of one goal.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SkillLimits {
+    /// Policy queries (chunks) at most.
+    pub max_chunks: u32,
+    /// Wall-clock seconds at most.
+    pub max_duration_s: f64,
+}
+
+impl Default for SkillLimits {
+    fn default() -> Self {
+        Self { max_chunks: 40, max_duration_s: 120.0 }
+    }
+}
+
+/// `skill/<name>/goal`: the query payload.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SkillGoal {
+    pub v: u32,
+    pub goal_id: String,
+    /// The operation in language ("pick up the object and place it in the bowl").
+    pub operation: String,
+    pub targets: Vec<SkillTarget>,
+    #[serde(default)]
+    pub limits: SkillLimits,
+    /// Cancel a running goal and start this one instead of being refused.
+    #[serde(default)]
+    pub preempt: bool,
+}
+
+/// Where the skill is in its sub-task.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Phase {
+    Grounding,
+    Approach,
+    Descend,
+    Grasp,
+    Lift,
+    Transfer,
+    Place,
+    Release,
+    Retreat,
+    Done,
+}
+
+/// What the grounder made of one target at this query.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GroundedTarget {
+    pub role: String,
+    pub label: String,
+    /// `None` when the target was not grounded at this query.
+    pub box_2d: Option<Box2>,
+    /// Oriented metric box in the robot base frame.
+    pub box_base: Option<OrientedBox3>,
+    pub score: f64,
+}
+
+/// A prompt point as the tracker gave it at this query.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PromptPoint {
+    pub role: String,
+    pub point: PixelPoint,
+    pub visible: bool,
+}
+
+/// One feedback message, sent after every executed chunk.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SkillFeedback {
+    pub goal_id: String,
+    pub chunk_index: u32,
+    pub phase: Phase,
+    pub grounded: Vec<GroundedTarget>,
+    pub prompts: Vec<PromptPoint>,
+    /// The frame the chunk was computed from.
+    pub frame_seq: u64,
+    pub state: RobotState,
+}
+
+/// Why a goal failed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, PartialOrd, Ord)]
+#[serde(rename_all = "kebab-case")]
+pub enum FailureCause {
+    TargetNotGrounded,
+    Unreachable,
+    GraspMissed,
+    Dropped,
+    Timeout,
+    Cancelled,
+    Internal,
+}
+
+impl FailureCause {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            FailureCause::TargetNotGrounded => "target-not-grounded",
+            FailureCause::Unreachable => "unreachable",
+            FailureCause::GraspMissed => "grasp-missed",
+            FailureCause::Dropped => "dropped",
+            FailureCause::Timeout => "timeout",
+            FailureCause::Cancelled => "cancelled",
+            FailureCause::Internal => "internal",
+        }
+    }
+}
+
+/// How a goal ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Outcome {
+    Succeeded,
+    Failed,
+    Cancelled,
+}
+
+/// The last message of a goal.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SkillResult {
+    pub goal_id: String,
+    pub outcome: Outcome,
+    /// Set when `outcome` is `failed` (and `cancelled` for cancelled goals).
+    pub cause: Option<FailureCause>,
+    pub message: String,
+    pub chunks: u32,
+    pub duration_s: f64,
+}
+
+impl SkillResult {
+    pub fn succeeded(goal_id: &str, chunks: u32, duration_s: f64) -> Self {
+        Self {
+            goal_id: goal_id.into(),
+            outcome: Outcome::Succeeded,
+            cause: None,
+            message: String::new(),
+            chunks,
+            duration_s,
+        }
+    }
+
+    pub fn failed(
+        goal_id: &str,
+        cause: FailureCause,
+        message: impl Into<String>,
+        chunks: u32,
+        duration_s: f64,
+    ) -> Self {
+        let outcome = if cause == FailureCause::Cancelled { Outcome::Cancelled } else { Outcome::Failed };
+        Self { goal_id: goal_id.into(), outcome, cause: Some(cause), message: message.into(), chunks, duration_s }
+    }
+}
+
+/// One reply on the goal query: accepted first, then feedback, then one result.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "type", rename_all = "snake_case")]
+pub enum SkillReply {
+    Accepted {
+        v: u32,
+        goal_id: String,
+    },
+    Feedback {
+        v: u32,
+        #[serde(flatten)]
+        feedback: SkillFeedback,
+    },
+    Result {
+        v: u32,
+        #[serde(flatten)]
+        result: SkillResult,
+    },
+}
+
+impl SkillReply {
+    pub fn version(&self) -> u32 {
+        match self {
+            SkillReply::Accepted { v, .. } | SkillReply::Feedback { v, .. } | SkillReply::Result { v, .. } => *v,
+        }
+    }
+}
+
+/// `skill/<name>/cancel`: a put with this payload.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CancelRequest {
+    pub v: u32,
+    pub goal_id: String,
+}
+
+/// A labelled point for a tracker.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LabelledPoint {
+    pub label: String,
+    pub point: PixelPoint,
+}
+
+/// `tracker/<name>/reinit`: replace all tracks with these points on the named frame.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrackerReinit {
+    pub v: u32,
+    pub frame: FrameRef,
+    pub points: Vec<LabelledPoint>,
+}
+
+/// The ack of a reinit.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrackerAck {
+    pub v: u32,
+    pub tracker: String,
+    pub points: usize,
+    /// The frame the tracks were initialised on.
+    pub frame_seq: u64,
+}
+
+/// A prompt to a remote grounder, WildDet3D style: a text, a box `[x0, y0, x1, y1]`, or
+/// points `(x, y, 1 | 0)` (1 = on the object, 0 = background), original pixels.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GrounderPrompt {
+    #[serde(default)]
+    pub text: Option<String>,
+    #[serde(default, rename = "box")]
+    pub box_xyxy: Option<[f64; 4]>,
+    #[serde(default)]
+    pub points: Vec<[f64; 3]>,
+}
+
+/// `grounder/<name>/detect` request header; the image travels as blob `rgb` (u8, [h, w, 3]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GrounderRequest {
+    pub v: u32,
+    pub intrinsics: Intrinsics,
+    pub prompts: Vec<GrounderPrompt>,
+}
+
+/// `grounder/<name>/detect` reply header: one row per prompt, in order; blob `depth`
+/// (f32, [h, w], metres) carries the predicted depth map.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GrounderReply {
+    pub v: u32,
+    /// (N, 4) xyxy pixels.
+    pub boxes: Vec<[f64; 4]>,
+    /// (N, 10): centre xyz, size w h l, quaternion wxyz; camera frame, metres.
+    pub boxes3d: Vec<[f64; 10]>,
+    /// (N): a score <= 0 means "not found" for that prompt.
+    pub scores: Vec<f64>,
+}

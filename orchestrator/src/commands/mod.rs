@@ -1,0 +1,10 @@
+//! The `gam` subcommands.
+
+pub mod bench;
+pub mod demo;
+pub mod serve;
+
+/// A multi-threaded tokio runtime (zenoh needs one).
+pub fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
+    Ok(tokio::runtime::Builder::new_multi_thread().enable_all().worker_threads(2).build()?)
+}

@@ -1,0 +1,7 @@
+//! gam-orchestrator: the task-graph executor, the evaluation runner, reports, and the
+//! `gam` command line that runs them and serves components.
+//!
+//! The orchestrator talks to the world, the skill and the trackers only over zenoh; it
+//! links `gam-sim` solely to host the embedded world server in its own process.
+
+pub mod bus_args;

@@ -1,0 +1,242 @@
+//! The world server: serves a [`World`] on zenoh exactly like a robot bridge would
+//! (camera frames, robot state, lockstep `execute`) plus the simulator-only keys
+//! (`sim/reset`, `sim/event`, `sim/truth`) and a liveliness token. See PROTOCOL.md.
+//!
+//! All requests are handled in order by one world thread that owns the world, so
+//! replies are deterministic whatever the number of clients. A request that fails
+//! gets an error reply and the world keeps serving.
+
+use std::panic::AssertUnwindSafe;
+use std::sync::mpsc;
+use std::thread::JoinHandle;
+
+use gam_core::codec::{self, CodecError};
+use gam_core::keys::KeySpace;
+use gam_core::wire::{
+    ErrorCode, ErrorReply, EventRequest, ExecuteReply, ExecuteRequest, ResetRequest, TruthReply, TruthRequest,
+    WorldReply, PROTOCOL_VERSION,
+};
+use zenoh::query::Query;
+use zenoh::{Session, Wait};
+
+use crate::world::{World, WorldError};
+
+/// What went wrong starting the server.
+#[derive(Debug, thiserror::Error)]
+pub enum ServerError {
+    #[error("declaring `{key}` on zenoh: {message}")]
+    Declare { key: String, message: String },
+    #[error("starting the world thread: {0}")]
+    Thread(String),
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Kind {
+    Frame,
+    State,
+    Execute,
+    Reset,
+    Event,
+    Truth,
+}
+
+/// A running world server; dropping it (or [`WorldServer::shutdown`]) stops serving and
+/// withdraws the liveliness token.
+#[derive(Debug)]
+pub struct WorldServer {
+    queryables: Vec<zenoh::query::Queryable<()>>,
+    token: Option<zenoh::liveliness::LivelinessToken>,
+    thread: Option<JoinHandle<()>>,
+    keys: KeySpace,
+}
+
+impl WorldServer {
+    /// Starts serving `world` on `session` under `keys`.
+    pub async fn start(session: &Session, world: World, keys: KeySpace) -> Result<Self, ServerError> {
+        let camera = world.camera().name.clone();
+        let (tx, rx) = mpsc::channel::<(Kind, Query)>();
+        let routes = [
+            (Kind::Frame, keys.camera_frame(&camera)),
+            (Kind::State, keys.robot_state()),
+            (Kind::Execute, keys.robot_execute()),
+            (Kind::Reset, keys.sim_reset()),
+            (Kind::Event, keys.sim_event()),
+            (Kind::Truth, keys.sim_truth()),
+        ];
+        let declare_err = |key: &str, e: zenoh::Error| ServerError::Declare { key: key.into(), message: e.to_string() };
+        let frame_pub = session
+            .declare_publisher(keys.camera_frame(&camera))
+            .await
+            .map_err(|e| declare_err(&keys.camera_frame(&camera), e))?;
+        let state_pub =
+            session.declare_publisher(keys.robot_state()).await.map_err(|e| declare_err(&keys.robot_state(), e))?;
+        let mut queryables = Vec::new();
+        for (kind, key) in routes {
+            let tx = tx.clone();
+            let q = session
+                .declare_queryable(key.clone())
+                .callback(move |query| {
+                    // The world thread is gone only when the server is shutting down.
+                    let _ = tx.send((kind, query));
+                })
+                .await
+                .map_err(|e| declare_err(&key, e))?;
+            queryables.push(q);
+        }
+        drop(tx);
+        let thread = std::thread::Builder::new()
+            .name("gam-world".into())
+            .spawn(move || world_thread(world, rx, frame_pub, state_pub))
+            .map_err(|e| ServerError::Thread(e.to_string()))?;
+        let alive = keys.alive("world");
+        let token = session.liveliness().declare_token(alive.clone()).await.map_err(|e| declare_err(&alive, e))?;
+        tracing::info!(namespace = keys.namespace(), camera, "world serving");
+        Ok(Self { queryables, token: Some(token), thread: Some(thread), keys })
+    }
+
+    pub fn keys(&self) -> &KeySpace {
+        &self.keys
+    }
+
+    /// Stops serving and waits for the world thread to finish its current request.
+    pub fn shutdown(mut self) {
+        self.stop();
+    }
+
+    fn stop(&mut self) {
+        self.token.take();
+        self.queryables.clear();
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+impl Drop for WorldServer {
+    fn drop(&mut self) {
+        self.stop();
+    }
+}
+
+fn reply_error(query: &Query, reply: &ErrorReply) {
+    tracing::warn!(key = %query.key_expr(), error = %reply, "request refused");
+    if let Err(e) = query.reply_err(codec::encode_json(reply)).wait() {
+        tracing::warn!(error = %e, "sending an error reply failed");
+    }
+}
+
+fn reply_ok(query: &Query, payload: Vec<u8>) {
+    if let Err(e) = query.reply(query.key_expr().clone(), payload).wait() {
+        tracing::warn!(error = %e, key = %query.key_expr(), "sending a reply failed");
+    }
+}
+
+fn payload(query: &Query) -> Vec<u8> {
+    query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default()
+}
+
+fn decode<T: serde::de::DeserializeOwned>(query: &Query) -> Result<T, ErrorReply> {
+    let bytes = payload(query);
+    if bytes.is_empty() {
+        return Err(ErrorReply::from_codec(&CodecError::MissingVersion));
+    }
+    codec::decode_json(&bytes).map_err(|e| ErrorReply::from_codec(&e))
+}
+
+fn world_reply(world: &World) -> Vec<u8> {
+    codec::encode_json(&WorldReply {
+        v: PROTOCOL_VERSION,
+        state: world.state(),
+        objects: world.objects(),
+        camera: world.camera().clone(),
+        control_period_s: world.control_period_s(),
+    })
+}
+
+fn world_thread(
+    mut world: World,
+    rx: mpsc::Receiver<(Kind, Query)>,
+    frame_pub: zenoh::pubsub::Publisher<'static>,
+    state_pub: zenoh::pubsub::Publisher<'static>,
+) {
+    while let Ok((kind, query)) = rx.recv() {
+        let outcome =
+            std::panic::catch_unwind(AssertUnwindSafe(|| handle(&mut world, kind, &query, &frame_pub, &state_pub)));
+        if outcome.is_err() {
+            tracing::error!(?kind, "the world panicked handling a request");
+            reply_error(&query, &ErrorReply::new(ErrorCode::Internal, "the world failed handling this request", None));
+        }
+    }
+    tracing::info!("world thread stopped");
+}
+
+fn handle(
+    world: &mut World,
+    kind: Kind,
+    query: &Query,
+    frame_pub: &zenoh::pubsub::Publisher<'static>,
+    state_pub: &zenoh::pubsub::Publisher<'static>,
+) {
+    let result: Result<Vec<u8>, ErrorReply> = match kind {
+        Kind::Frame => {
+            let with_instance = query.parameters().get("instance").is_some_and(|v| v == "true" || v.is_empty());
+            let mut frame = world.frame();
+            if !with_instance {
+                frame.instance = None;
+            }
+            Ok(frame.encode())
+        }
+        Kind::State => Ok(codec::encode_json(&world.state())),
+        Kind::Execute => decode::<ExecuteRequest>(query).and_then(|req| {
+            let steps = world.execute(&req.targets).map_err(|e: WorldError| e.to_reply())?;
+            let state = world.state();
+            let bytes = codec::encode_json(&state);
+            if let Err(e) = state_pub.put(bytes).wait() {
+                tracing::warn!(error = %e, "publishing the robot state failed");
+            }
+            let mut frame = world.frame();
+            frame.instance = None;
+            if let Err(e) = frame_pub.put(frame.encode()).wait() {
+                tracing::warn!(error = %e, "publishing the frame failed");
+            }
+            Ok(codec::encode_json(&ExecuteReply {
+                v: PROTOCOL_VERSION,
+                state,
+                executed_steps: steps,
+                control_period_s: world.control_period_s(),
+            }))
+        }),
+        Kind::Reset => decode::<ResetRequest>(query).and_then(|req| {
+            if let Some(cam) = &req.scene.camera {
+                if cam.name != world.camera().name {
+                    return Err(ErrorReply::new(
+                        ErrorCode::BadRequest,
+                        format!("this world serves camera `{}`, not `{}`", world.camera().name, cam.name),
+                        Some("scene.camera.name".into()),
+                    ));
+                }
+            }
+            world.reset(&req.scene, req.seed).map_err(|e| e.to_reply())?;
+            Ok(world_reply(world))
+        }),
+        Kind::Event => decode::<EventRequest>(query).and_then(|req| {
+            world.apply_event(&req.event).map_err(|e| e.to_reply())?;
+            Ok(world_reply(world))
+        }),
+        Kind::Truth => decode::<TruthRequest>(query).and_then(|req| {
+            let values = world.evaluate(&req.predicates).map_err(|e| e.to_reply())?;
+            Ok(codec::encode_json(&TruthReply {
+                v: PROTOCOL_VERSION,
+                sim_time_s: world.time_s(),
+                state: world.state(),
+                objects: world.objects(),
+                held: world.held(),
+                values,
+            }))
+        }),
+    };
+    match result {
+        Ok(bytes) => reply_ok(query, bytes),
+        Err(reply) => reply_error(query, &reply),
+    }
+}

@@ -1,0 +1,800 @@
+//! The observation builder: it owns the step from grounded objects, a metric depth map
+//! and dense image features to GAM's object-centric observation (paper Sec. 3.2), the
+//! input of every action head. It owns the layout of that observation too, written out
+//! below, so that weights trained elsewhere can rely on it.
+//!
+//! # Inputs
+//!
+//! [`ObservationInput`]: the calibrated camera ([`CameraModel`]: intrinsics, `T_base_camera`),
+//! the depth map (metres along the camera z axis, NaN = invalid; the size of the intrinsics),
+//! a dense [`FeatureMap`] covering the whole image (any resolution), one
+//! `Option<GroundedObject>` per object slot (`None` = ungrounded), and the joint state at
+//! the current and the previous frame.
+//!
+//! # Output layout ([`Observation`])
+//!
+//! **Grid.** The image (`W` x `H` pixels) is split into `G` x `G` cells (`G` =
+//! [`ObservationConfig::grid`], 16), each `W/G` x `H/G` pixels (40 x 30 for 640 x 480).
+//! Cell `(r, c)` (row 0 at the image top) has index `r * G + c` and spans
+//! `x in [c*W/G - 0.5, (c+1)*W/G - 0.5]`, `y in [r*H/G - 0.5, (r+1)*H/G - 0.5]` in
+//! continuous pixel coordinates (OpenCV: the centre of the top-left pixel is (0, 0)).
+//!
+//! - `box_cover[r*G + c]`: `max_i area(u_i ∩ cell) / area(cell)` over the present objects'
+//!   2D boxes `u_i` (continuous areas);
+//! - `silhouette_cover[r*G + c]`: the fraction of the cell's pixels whose centre lies in the
+//!   robot silhouette (the robot's URDF primitives posed by forward kinematics at `q_rad`,
+//!   `gripper_width_m`, projected with the camera calibration);
+//! - `cell_kept[r*G + c]` = `box_cover >= 0.30 || silhouette_cover > 0.10`
+//!   ([`cell_is_kept`]; thresholds [`ObservationConfig::box_cover_min`],
+//!   [`ObservationConfig::silhouette_cover_min`]; decided in f64 before the covers are
+//!   stored as f32).
+//!
+//! **Image tokens.** `image_tokens`: `G*G*C` f32, cell-major then channel
+//! (`image_tokens[(r*G + c)*C + k]`), `C` = `feature_channels` = the feature map's
+//! channels. A kept cell holds the area-weighted average of the feature map over the
+//! cell's region of the feature map (the feature map spans the image: cell `(r, c)`
+//! covers feature columns `[c*Wf/G, (c+1)*Wf/G)` and rows `[r*Hf/G, (r+1)*Hf/G)`, with
+//! fractional pixels weighted by their overlap); a cell that is not kept is all zeros.
+//!
+//! **Detection tokens.** `objects`: exactly [`ObservationConfig::max_objects`] slots
+//! ([`ObjectTokenInput`]), in the order of [`ObservationInput::objects`]; slots beyond the
+//! given objects are absent. For a present object, the depth map is back-projected with the
+//! intrinsics, transformed to the base frame with `T_base_camera`, and cropped to the
+//! points inside `box_base` inflated by [`ObservationConfig::box_inflation_m`] on every side
+//! (faces included; pixels with NaN or non-positive depth are skipped). Of the
+//! `points_in_box` cropped points, `P` = [`ObservationConfig::points_per_object`] are
+//! sampled into `points_base` (base frame, metres, f32): without replacement when there
+//! are at least `P`, `P` draws with replacement when there are fewer, none when there are
+//! none. Slot `i` samples with `ChaCha8Rng::seed_from_u64(seed)` on stream `i`
+//! (`set_stream(i)`), so a seed gives the same sample bit for bit. An absent slot has
+//! `present = false`, an all-zero descriptor and no points (the head puts its learned null
+//! token in all of the slot's token positions).
+//!
+//! The descriptor `z_i` (f32, [`descriptor_len`]`(F)` values, 576 for `F` = 8;
+//! offsets in [`DescriptorLayout`]):
+//!
+//! | offset (F = 8) | offset (any F) | len     | content |
+//! |---------------:|---------------:|--------:|---------|
+//! | 0              | 0              | 4       | normalized 2D box `[x0/W, y0/H, x1/W, y1/H]` (`W`, `H` of the intrinsics) |
+//! | 4              | 4              | 3       | box centre `c_i`, base frame, metres `[x, y, z]` |
+//! | 7              | 7              | 6F = 48 | Fourier features `γ(c_i)`: value `7 + 6k + 2a` is `sin(2^k π c_a)`, `7 + 6k + 2a + 1` is `cos(2^k π c_a)`, for frequency `k = 0..F-1` (outer) and axis `a = x, y, z` (inner) |
+//! | 55             | 7 + 6F         | 512     | point-cloud feature `φ(P_i)` ([`POINT_FEATURE_DIM`]): zeros here; the head's point encoder fills it from `points_base` |
+//! | 567            | 519 + 6F       | 3       | extents `e_i`: full side lengths along the box axes, metres |
+//! | 570            | 522 + 6F       | 6       | 6D rotation `r_i` = first two columns of the box rotation (base frame), `[r00, r10, r20, r01, r11, r21]` ([`OrientedBox3::rotation_6d`]) |
+//!
+//! **State-history token.** `state_history`: 16 f32 = `[q_rad (7), gripper_width_m (1),
+//! prev_q_rad (7), prev_gripper_width_m (1)]` (radians, metres).
+//!
+//! With `M` tokens per object the head sees `L = G^2 + M*N + 1` condition tokens.
+
+mod silhouette;
+
+use gam_core::camera::CameraModel;
+use gam_core::geometry::{Box2, OrientedBox3, PixelPoint};
+use gam_core::image::DepthImage;
+use gam_core::robot::{RobotModel, ARM_DOF};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use silhouette::SilhouetteRaster;
+
+/// Width of the point-cloud feature slot `φ(P_i)` in the descriptor.
+pub const POINT_FEATURE_DIM: usize = 512;
+
+/// Length of the state-history token: current and previous joints and gripper width.
+pub const STATE_HISTORY_LEN: usize = 2 * (ARM_DOF + 1);
+
+/// Camera z (metres) under which a box corner counts as behind the camera for the crop
+/// rectangle (the whole image is visited then).
+const CROP_NEAR_M: f64 = 1e-6;
+
+/// The observation builder's constants; [`Default`] holds the paper's values.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ObservationConfig {
+    /// Grid side `G`: the image is split into `G` x `G` cells (16).
+    pub grid: usize,
+    /// A cell is kept if some object's 2D box covers at least this fraction of it (0.30).
+    pub box_cover_min: f64,
+    /// ... or if the robot silhouette covers more than this fraction of it (0.10).
+    pub silhouette_cover_min: f64,
+    /// Points `P` sampled per object (512).
+    pub points_per_object: usize,
+    /// Margin added to each side of the 3D box before cropping, metres (0.01).
+    pub box_inflation_m: f64,
+    /// Fourier frequencies `F` of the centre encoding (8).
+    pub fourier_freqs: usize,
+    /// Object slots `N` (2: roles "object" and "destination").
+    pub max_objects: usize,
+    /// Seed of the point sampler.
+    pub seed: u64,
+}
+
+impl Default for ObservationConfig {
+    fn default() -> Self {
+        Self {
+            grid: 16,
+            box_cover_min: 0.30,
+            silhouette_cover_min: 0.10,
+            points_per_object: 512,
+            box_inflation_m: 0.01,
+            fourier_freqs: 8,
+            max_objects: 2,
+            seed: 0,
+        }
+    }
+}
+
+/// Dense image features covering the whole image, row-major HWC f32
+/// (`data[(y * width + x) * channels + k]`).
+#[derive(Clone, PartialEq)]
+pub struct FeatureMap {
+    pub width: usize,
+    pub height: usize,
+    pub channels: usize,
+    pub data: Vec<f32>,
+}
+
+impl std::fmt::Debug for FeatureMap {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "FeatureMap({}x{}x{}, {} values)", self.width, self.height, self.channels, self.data.len())
+    }
+}
+
+impl FeatureMap {
+    /// A feature map from raw HWC values; checks that it is non-empty and sized right.
+    pub fn new(width: usize, height: usize, channels: usize, data: Vec<f32>) -> Result<Self, ObservationError> {
+        let map = Self { width, height, channels, data };
+        map.check()?;
+        Ok(map)
+    }
+
+    /// An all-zero feature map.
+    pub fn zeros(width: usize, height: usize, channels: usize) -> Self {
+        Self { width, height, channels, data: vec![0.0; width * height * channels] }
+    }
+
+    /// The `channels` values of feature pixel (x, y).
+    pub fn pixel(&self, x: usize, y: usize) -> &[f32] {
+        let i = (y * self.width + x) * self.channels;
+        &self.data[i..i + self.channels]
+    }
+
+    fn check(&self) -> Result<(), ObservationError> {
+        if self.width == 0 || self.height == 0 || self.channels == 0 {
+            return Err(ObservationError::EmptyFeatureMap {
+                width: self.width,
+                height: self.height,
+                channels: self.channels,
+            });
+        }
+        let expected = self.width * self.height * self.channels;
+        if self.data.len() != expected {
+            return Err(ObservationError::FeatureDataLength {
+                width: self.width,
+                height: self.height,
+                channels: self.channels,
+                expected,
+                got: self.data.len(),
+            });
+        }
+        Ok(())
+    }
+}
+
+/// One grounded object, as a grounder returns it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GroundedObject {
+    /// The slot's role, e.g. "object" or "destination".
+    pub role: String,
+    /// The grounder's label (the query text or category).
+    pub label: String,
+    /// 2D box `u_i` in pixels of the image.
+    pub box_2d: Box2,
+    /// Metric oriented 3D box `b_i` in the robot base frame.
+    pub box_base: OrientedBox3,
+    /// The grounder's confidence.
+    pub score: f64,
+}
+
+/// Everything one observation is built from.
+#[derive(Debug, Clone, Copy)]
+pub struct ObservationInput<'a> {
+    /// Calibrated camera of the image: intrinsics and `T_base_camera`.
+    pub camera: &'a CameraModel,
+    /// Metric depth along the camera z axis, the size of the intrinsics; NaN = invalid.
+    pub depth: &'a DepthImage,
+    /// Dense features covering the whole image.
+    pub features: &'a FeatureMap,
+    /// One entry per object slot (at most `max_objects`); `None` = ungrounded.
+    pub objects: &'a [Option<GroundedObject>],
+    /// Arm joints now, radians.
+    pub q_rad: [f64; ARM_DOF],
+    /// Gripper width now, metres.
+    pub gripper_width_m: f64,
+    /// Arm joints at the previous frame.
+    pub prev_q_rad: [f64; ARM_DOF],
+    /// Gripper width at the previous frame.
+    pub prev_gripper_width_m: f64,
+}
+
+/// The detection-token input of one object slot.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ObjectTokenInput {
+    /// Whether the slot holds a grounded object.
+    pub present: bool,
+    /// `z_i` (layout in the module docs and [`DescriptorLayout`]); all zeros when absent.
+    pub descriptor: Vec<f32>,
+    /// `P` sampled points of the cropped cloud, base frame, metres; empty when absent or
+    /// when no point was inside the box.
+    pub points_base: Vec<[f32; 3]>,
+    /// How many points the crop found before sampling.
+    pub points_in_box: usize,
+}
+
+/// GAM's object-centric observation (layout in the module docs).
+#[derive(Clone, PartialEq)]
+pub struct Observation {
+    /// Grid side `G`.
+    pub grid: usize,
+    /// `G*G`, row-major (row 0 at the image top): whether the cell's image token is kept.
+    pub cell_kept: Vec<bool>,
+    /// `G*G`: largest fraction of the cell covered by a present object's 2D box.
+    pub box_cover: Vec<f32>,
+    /// `G*G`: fraction of the cell's pixels covered by the robot silhouette.
+    pub silhouette_cover: Vec<f32>,
+    /// `G*G*C`: pooled features, `[(r*G + c)*C + k]`, zero where the cell is not kept.
+    pub image_tokens: Vec<f32>,
+    /// `C`, the feature channels.
+    pub feature_channels: usize,
+    /// Exactly `max_objects` slots.
+    pub objects: Vec<ObjectTokenInput>,
+    /// `[q (7), gripper (1), prev q (7), prev gripper (1)]`.
+    pub state_history: Vec<f32>,
+}
+
+impl std::fmt::Debug for Observation {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Observation")
+            .field("grid", &self.grid)
+            .field("cells_kept", &self.cell_kept.iter().filter(|k| **k).count())
+            .field("feature_channels", &self.feature_channels)
+            .field(
+                "objects",
+                &self.objects.iter().map(|o| (o.present, o.points_in_box, o.points_base.len())).collect::<Vec<_>>(),
+            )
+            .field("state_history", &self.state_history)
+            .finish()
+    }
+}
+
+impl Observation {
+    /// The `C` pooled features of cell (row, col).
+    pub fn image_token(&self, row: usize, col: usize) -> &[f32] {
+        let i = (row * self.grid + col) * self.feature_channels;
+        &self.image_tokens[i..i + self.feature_channels]
+    }
+
+    /// How many cells are kept.
+    pub fn kept_cells(&self) -> usize {
+        self.cell_kept.iter().filter(|k| **k).count()
+    }
+}
+
+/// Why an observation could not be built.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ObservationError {
+    #[error("observation config: {0}")]
+    InvalidConfig(String),
+    #[error("camera `{camera}`: intrinsics are invalid (need finite fx, fy > 0, cx, cy and a non-empty image)")]
+    InvalidIntrinsics { camera: String },
+    #[error(
+        "depth map is {depth_width_px}x{depth_height_px} but the intrinsics of camera `{camera}` are \
+         {intrinsics_width_px}x{intrinsics_height_px}"
+    )]
+    DepthSizeMismatch {
+        camera: String,
+        depth_width_px: u32,
+        depth_height_px: u32,
+        intrinsics_width_px: u32,
+        intrinsics_height_px: u32,
+    },
+    #[error("depth map {width_px}x{height_px} needs {expected} values, has {got}")]
+    DepthDataLength { width_px: u32, height_px: u32, expected: usize, got: usize },
+    #[error("feature map is empty ({width}x{height}x{channels})")]
+    EmptyFeatureMap { width: usize, height: usize, channels: usize },
+    #[error("feature map {width}x{height}x{channels} needs {expected} values, has {got}")]
+    FeatureDataLength { width: usize, height: usize, channels: usize, expected: usize, got: usize },
+    #[error("{given} objects for {max} object slots")]
+    TooManyObjects { given: usize, max: usize },
+    #[error("object slot {slot} (`{role}`): {reason}")]
+    InvalidObject { slot: usize, role: String, reason: String },
+    #[error("state history: {what} is not finite")]
+    NonFiniteState { what: &'static str },
+}
+
+/// Offsets of the fields of the descriptor `z_i` for `F` Fourier frequencies.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct DescriptorLayout {
+    /// Normalized 2D box, 4 values.
+    pub box_2d: usize,
+    /// Centre `c_i`, 3 values.
+    pub center: usize,
+    /// Fourier features, `6F` values.
+    pub fourier: usize,
+    /// Point-cloud feature slot, [`POINT_FEATURE_DIM`] values.
+    pub point_feature: usize,
+    /// Extents `e_i`, 3 values.
+    pub extents: usize,
+    /// 6D rotation `r_i`, 6 values.
+    pub rotation_6d: usize,
+    /// Total length.
+    pub len: usize,
+}
+
+impl DescriptorLayout {
+    /// The layout for `fourier_freqs` frequencies.
+    pub const fn new(fourier_freqs: usize) -> Self {
+        let fourier = 7;
+        let point_feature = fourier + 6 * fourier_freqs;
+        let extents = point_feature + POINT_FEATURE_DIM;
+        let rotation_6d = extents + 3;
+        Self { box_2d: 0, center: 4, fourier, point_feature, extents, rotation_6d, len: rotation_6d + 6 }
+    }
+}
+
+/// Length of the descriptor `z_i`: `4 + 3 + 3*2*F + 512 + 3 + 6` (576 for `F` = 8).
+pub const fn descriptor_len(fourier_freqs: usize) -> usize {
+    DescriptorLayout::new(fourier_freqs).len
+}
+
+/// The keep rule: `box_cover >= box_cover_min` or `silhouette_cover > silhouette_cover_min`.
+pub fn cell_is_kept(box_cover: f64, silhouette_cover: f64, config: &ObservationConfig) -> bool {
+    box_cover >= config.box_cover_min || silhouette_cover > config.silhouette_cover_min
+}
+
+/// Per-cell box coverage on a `grid` x `grid` split of a `width_px` x `height_px` image:
+/// `max_i area(box_i ∩ cell) / area(cell)`, row-major.
+pub fn box_cover_cells(boxes: &[Box2], width_px: u32, height_px: u32, grid: usize) -> Vec<f64> {
+    let mut out = vec![0.0; grid * grid];
+    if grid == 0 {
+        return out;
+    }
+    let cw = f64::from(width_px) / grid as f64;
+    let ch = f64::from(height_px) / grid as f64;
+    let area = cw * ch;
+    if area <= 0.0 {
+        return out;
+    }
+    for b in boxes {
+        for r in 0..grid {
+            let (y0, y1) = (r as f64 * ch - 0.5, (r + 1) as f64 * ch - 0.5);
+            let dy = b.y1_px.min(y1) - b.y0_px.max(y0);
+            if dy.is_nan() || dy <= 0.0 {
+                continue;
+            }
+            for c in 0..grid {
+                let (x0, x1) = (c as f64 * cw - 0.5, (c + 1) as f64 * cw - 0.5);
+                let dx = b.x1_px.min(x1) - b.x0_px.max(x0);
+                if dx > 0.0 {
+                    let cover = dx * dy / area;
+                    let cell = &mut out[r * grid + c];
+                    *cell = cell.max(cover);
+                }
+            }
+        }
+    }
+    out
+}
+
+/// First pixel (column or row) of cell `cell` along an axis of `dim` pixels split into
+/// `grid` cells: the first pixel whose centre lies in the cell. `cell = grid` gives `dim`.
+fn cell_pixel_start(cell: usize, dim: usize, grid: usize) -> usize {
+    if grid == 0 {
+        return 0;
+    }
+    let s = (cell as f64 * dim as f64 / grid as f64 - 0.5).ceil().max(0.0);
+    // Clamped to [0, dim].
+    (s as usize).min(dim)
+}
+
+/// The descriptor `z_i` of a present object (layout in the module docs), for an image of
+/// `width_px` x `height_px` and `fourier_freqs` frequencies; the point-feature slot is zero.
+pub fn object_descriptor(object: &GroundedObject, width_px: u32, height_px: u32, fourier_freqs: usize) -> Vec<f32> {
+    let layout = DescriptorLayout::new(fourier_freqs);
+    let mut z = vec![0.0f32; layout.len];
+    let ub = object.box_2d.normalized(width_px, height_px);
+    for (dst, v) in z[layout.box_2d..layout.box_2d + 4].iter_mut().zip(ub) {
+        *dst = v as f32;
+    }
+    let c = object.box_base.center_m;
+    for (dst, v) in z[layout.center..layout.center + 3].iter_mut().zip(c) {
+        *dst = v as f32;
+    }
+    for k in 0..fourier_freqs {
+        let scale = 2f64.powi(k as i32) * std::f64::consts::PI;
+        for (a, v) in c.iter().enumerate() {
+            let (s, co) = (scale * v).sin_cos();
+            let i = layout.fourier + 6 * k + 2 * a;
+            z[i] = s as f32;
+            z[i + 1] = co as f32;
+        }
+    }
+    for (dst, v) in z[layout.extents..layout.extents + 3].iter_mut().zip(object.box_base.extents_m) {
+        *dst = v as f32;
+    }
+    for (dst, v) in z[layout.rotation_6d..layout.rotation_6d + 6].iter_mut().zip(object.box_base.rotation_6d()) {
+        *dst = v as f32;
+    }
+    z
+}
+
+/// Inclusive pixel rectangle `(col0, col1, row0, row1)` that holds the image of every
+/// point of `box_base`, clamped to a `width` x `height` image; `None` when it misses the
+/// image. When a corner is (nearly) behind the camera the whole image is returned.
+fn crop_rect(camera: &CameraModel, box_base: &OrientedBox3, width: usize, height: usize) -> Option<[usize; 4]> {
+    if width == 0 || height == 0 {
+        return None;
+    }
+    let full = Some([0, width - 1, 0, height - 1]);
+    let T_camera_base = camera.T_base_camera().inverse();
+    let intr = &camera.intrinsics;
+    let (mut x0, mut x1, mut y0, mut y1) = (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
+    for corner in box_base.corners() {
+        let p = T_camera_base * corner;
+        if p.z.is_nan() || p.z <= CROP_NEAR_M {
+            return full;
+        }
+        let x = intr.fx_px * p.x / p.z + intr.cx_px;
+        let y = intr.fy_px * p.y / p.z + intr.cy_px;
+        if !x.is_finite() || !y.is_finite() {
+            return full;
+        }
+        x0 = x0.min(x);
+        x1 = x1.max(x);
+        y0 = y0.min(y);
+        y1 = y1.max(y);
+    }
+    // One pixel of margin against rounding; the box's image is the hull of its corners'.
+    let c0 = (x0.floor() - 1.0).max(0.0);
+    let c1 = (x1.ceil() + 1.0).min((width - 1) as f64);
+    let r0 = (y0.floor() - 1.0).max(0.0);
+    let r1 = (y1.ceil() + 1.0).min((height - 1) as f64);
+    if c0 > c1 || r0 > r1 {
+        return None;
+    }
+    // All four are clamped to the image above.
+    Some([c0 as usize, c1 as usize, r0 as usize, r1 as usize])
+}
+
+/// Back-projects `depth` with the camera, transforms it to the base frame and keeps the
+/// points inside `box_base` (faces included) into `out` (cleared first, base frame, f32);
+/// returns how many. Pixels with NaN or non-positive depth are skipped. Only pixels inside
+/// the bounding rectangle of the box's projected corners are visited, which gives the same
+/// points as back-projecting the whole map. The depth map should have the intrinsics' size;
+/// pixels beyond either are not visited.
+pub fn crop_points_in_box(
+    camera: &CameraModel,
+    depth: &DepthImage,
+    box_base: &OrientedBox3,
+    out: &mut Vec<[f32; 3]>,
+) -> usize {
+    out.clear();
+    let intr = &camera.intrinsics;
+    let width = (depth.width_px.min(intr.width_px)) as usize;
+    let height = (depth.height_px.min(intr.height_px)) as usize;
+    let stride = depth.width_px as usize;
+    if depth.data.len() < stride * depth.height_px as usize {
+        return 0;
+    }
+    let Some([c0, c1, r0, r1]) = crop_rect(camera, box_base, width, height) else {
+        return 0;
+    };
+    let T_base_camera = camera.T_base_camera();
+    let T_box_camera = box_base.pose().inverse() * T_base_camera;
+    let m = T_box_camera.rotation.to_rotation_matrix().into_inner();
+    let t = T_box_camera.translation.vector;
+    let h = box_base.extents() * 0.5;
+    // Box-frame direction of the pixel ray (camera z = 1): a0 + col * ax + row * ay.
+    let ax = m.column(0) / intr.fx_px;
+    let ay = m.column(1) / intr.fy_px;
+    let a0 = m.column(2) - ax * intr.cx_px - ay * intr.cy_px;
+    for row in r0..=r1 {
+        let base = a0 + ay * row as f64;
+        let line = &depth.data[row * stride..row * stride + width];
+        for col in c0..=c1 {
+            let d = line[col];
+            if d.is_nan() || d <= 0.0 || d.is_infinite() {
+                continue;
+            }
+            let d = f64::from(d);
+            let fc = col as f64;
+            let lx = d * (base.x + ax.x * fc) + t.x;
+            let ly = d * (base.y + ax.y * fc) + t.y;
+            let lz = d * (base.z + ax.z * fc) + t.z;
+            if lx.abs() <= h.x && ly.abs() <= h.y && lz.abs() <= h.z {
+                let p = T_base_camera * intr.backproject(PixelPoint::new(fc, row as f64), d);
+                out.push([p.x as f32, p.y as f32, p.z as f32]);
+            }
+        }
+    }
+    out.len()
+}
+
+/// Builds observations; owns the config, the robot model that poses the silhouette, and
+/// buffers re-used from call to call (the silhouette mask, the crop).
+#[derive(Debug)]
+pub struct ObservationBuilder {
+    config: ObservationConfig,
+    robot: RobotModel,
+    raster: SilhouetteRaster,
+    sil_cover: Vec<f64>,
+    crop: Vec<[f32; 3]>,
+    x_spans: Vec<(usize, f32)>,
+    x_offsets: Vec<usize>,
+    y_spans: Vec<(usize, f32)>,
+    y_offsets: Vec<usize>,
+}
+
+impl ObservationBuilder {
+    /// A builder with `config` that poses `robot` for the silhouette.
+    pub fn new(config: ObservationConfig, robot: RobotModel) -> Self {
+        Self {
+            config,
+            robot,
+            raster: SilhouetteRaster::default(),
+            sil_cover: Vec::new(),
+            crop: Vec::new(),
+            x_spans: Vec::new(),
+            x_offsets: Vec::new(),
+            y_spans: Vec::new(),
+            y_offsets: Vec::new(),
+        }
+    }
+
+    /// The builder's config.
+    pub fn config(&self) -> &ObservationConfig {
+        &self.config
+    }
+
+    /// Per-cell fraction (`G*G`, row-major) of pixels covered by the robot silhouette at
+    /// `q_rad`, `gripper_width_m`, seen by `camera`. All zeros for invalid intrinsics.
+    pub fn silhouette_cover(
+        &mut self,
+        camera: &CameraModel,
+        q_rad: &[f64; ARM_DOF],
+        gripper_width_m: f64,
+    ) -> Vec<f32> {
+        self.compute_silhouette(camera, q_rad, gripper_width_m);
+        self.sil_cover.iter().map(|&v| v as f32).collect()
+    }
+
+    /// Fills `self.sil_cover` (f64, `G*G`).
+    fn compute_silhouette(&mut self, camera: &CameraModel, q_rad: &[f64; ARM_DOF], gripper_width_m: f64) {
+        let g = self.config.grid;
+        let intr = &camera.intrinsics;
+        if !intr.is_valid() || q_rad.iter().any(|q| !q.is_finite()) {
+            self.sil_cover.clear();
+            self.sil_cover.resize(g * g, 0.0);
+            return;
+        }
+        let shapes = self.robot.posed_shapes(q_rad, gripper_width_m);
+        self.raster.reset(intr.width_px as usize, intr.height_px as usize);
+        self.raster.draw(intr, &camera.T_base_camera().inverse(), &shapes);
+        self.raster.cell_cover(g, &mut self.sil_cover);
+    }
+
+    /// Builds the observation of `input` (layout in the module docs).
+    pub fn build(&mut self, input: &ObservationInput) -> Result<Observation, ObservationError> {
+        self.validate(input)?;
+        let cfg = &self.config;
+        let g = cfg.grid;
+        let intr = input.camera.intrinsics;
+        let (w, h) = (intr.width_px, intr.height_px);
+
+        let boxes: Vec<Box2> = input.objects.iter().flatten().map(|o| o.box_2d).collect();
+        let box_cover = box_cover_cells(&boxes, w, h, g);
+        self.compute_silhouette(input.camera, &input.q_rad, input.gripper_width_m);
+        let cfg = &self.config;
+        let cell_kept: Vec<bool> =
+            box_cover.iter().zip(&self.sil_cover).map(|(&b, &s)| cell_is_kept(b, s, cfg)).collect();
+
+        let image_tokens = self.pool_features(input.features, &cell_kept);
+
+        let mut objects = Vec::with_capacity(self.config.max_objects);
+        for slot in 0..self.config.max_objects {
+            let token = match input.objects.get(slot).and_then(Option::as_ref) {
+                Some(object) => self.object_token(slot, object, input),
+                None => ObjectTokenInput {
+                    present: false,
+                    descriptor: vec![0.0; descriptor_len(self.config.fourier_freqs)],
+                    points_base: Vec::new(),
+                    points_in_box: 0,
+                },
+            };
+            objects.push(token);
+        }
+
+        let mut state_history = Vec::with_capacity(STATE_HISTORY_LEN);
+        state_history.extend(input.q_rad.iter().map(|&v| v as f32));
+        state_history.push(input.gripper_width_m as f32);
+        state_history.extend(input.prev_q_rad.iter().map(|&v| v as f32));
+        state_history.push(input.prev_gripper_width_m as f32);
+
+        Ok(Observation {
+            grid: g,
+            cell_kept,
+            box_cover: box_cover.iter().map(|&v| v as f32).collect(),
+            silhouette_cover: self.sil_cover.iter().map(|&v| v as f32).collect(),
+            image_tokens,
+            feature_channels: input.features.channels,
+            objects,
+            state_history,
+        })
+    }
+
+    fn validate(&self, input: &ObservationInput) -> Result<(), ObservationError> {
+        let cfg = &self.config;
+        if cfg.grid == 0 {
+            return Err(ObservationError::InvalidConfig("grid must be at least 1".into()));
+        }
+        if !cfg.box_cover_min.is_finite() || !cfg.silhouette_cover_min.is_finite() {
+            return Err(ObservationError::InvalidConfig("coverage thresholds must be finite".into()));
+        }
+        if !cfg.box_inflation_m.is_finite() {
+            return Err(ObservationError::InvalidConfig("box_inflation_m must be finite".into()));
+        }
+        if cfg.fourier_freqs > 32 {
+            return Err(ObservationError::InvalidConfig(format!(
+                "fourier_freqs = {} (at most 32: 2^k must stay meaningful)",
+                cfg.fourier_freqs
+            )));
+        }
+        let camera = input.camera;
+        let intr = &camera.intrinsics;
+        if !intr.is_valid() || !camera.T_base_camera.is_finite() {
+            return Err(ObservationError::InvalidIntrinsics { camera: camera.name.clone() });
+        }
+        let depth = input.depth;
+        if depth.width_px != intr.width_px || depth.height_px != intr.height_px {
+            return Err(ObservationError::DepthSizeMismatch {
+                camera: camera.name.clone(),
+                depth_width_px: depth.width_px,
+                depth_height_px: depth.height_px,
+                intrinsics_width_px: intr.width_px,
+                intrinsics_height_px: intr.height_px,
+            });
+        }
+        let expected = depth.pixel_count();
+        if depth.data.len() != expected {
+            return Err(ObservationError::DepthDataLength {
+                width_px: depth.width_px,
+                height_px: depth.height_px,
+                expected,
+                got: depth.data.len(),
+            });
+        }
+        input.features.check()?;
+        if input.objects.len() > cfg.max_objects {
+            return Err(ObservationError::TooManyObjects { given: input.objects.len(), max: cfg.max_objects });
+        }
+        for (slot, o) in input.objects.iter().enumerate() {
+            let Some(o) = o else { continue };
+            let bad = |reason: &str| ObservationError::InvalidObject {
+                slot,
+                role: o.role.clone(),
+                reason: reason.to_owned(),
+            };
+            if !o.box_2d.is_valid() {
+                return Err(bad("the 2D box is not finite or has x0 > x1 or y0 > y1"));
+            }
+            let b = &o.box_base;
+            if !b.center_m.iter().all(|v| v.is_finite()) {
+                return Err(bad("the 3D box centre is not finite"));
+            }
+            if !b.extents_m.iter().all(|v| v.is_finite() && *v >= 0.0) {
+                return Err(bad("the 3D box extents must be finite and non-negative"));
+            }
+            let qn: f64 = b.rotation_wxyz.iter().map(|v| v * v).sum();
+            if !b.rotation_wxyz.iter().all(|v| v.is_finite()) || qn < 1e-12 {
+                return Err(bad("the 3D box rotation is not a finite non-zero quaternion"));
+            }
+        }
+        if input.q_rad.iter().any(|v| !v.is_finite()) {
+            return Err(ObservationError::NonFiniteState { what: "q_rad" });
+        }
+        if !input.gripper_width_m.is_finite() {
+            return Err(ObservationError::NonFiniteState { what: "gripper_width_m" });
+        }
+        if input.prev_q_rad.iter().any(|v| !v.is_finite()) {
+            return Err(ObservationError::NonFiniteState { what: "prev_q_rad" });
+        }
+        if !input.prev_gripper_width_m.is_finite() {
+            return Err(ObservationError::NonFiniteState { what: "prev_gripper_width_m" });
+        }
+        Ok(())
+    }
+
+    /// The detection-token input of a present object in `slot`.
+    fn object_token(&mut self, slot: usize, object: &GroundedObject, input: &ObservationInput) -> ObjectTokenInput {
+        let cfg = &self.config;
+        let intr = &input.camera.intrinsics;
+        let descriptor = object_descriptor(object, intr.width_px, intr.height_px, cfg.fourier_freqs);
+        let crop_box = object.box_base.inflated(cfg.box_inflation_m);
+        let n = crop_points_in_box(input.camera, input.depth, &crop_box, &mut self.crop);
+        let p = cfg.points_per_object;
+        let mut points_base = Vec::with_capacity(if n > 0 { p } else { 0 });
+        if n > 0 && p > 0 {
+            let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
+            rng.set_stream(slot as u64);
+            if n >= p {
+                points_base.extend(rand::seq::index::sample(&mut rng, n, p).iter().map(|i| self.crop[i]));
+            } else {
+                points_base.extend((0..p).map(|_| self.crop[rng.gen_range(0..n)]));
+            }
+        }
+        ObjectTokenInput { present: true, descriptor, points_base, points_in_box: n }
+    }
+
+    /// Area-weighted average pooling of the feature map to the grid, for kept cells only.
+    fn pool_features(&mut self, features: &FeatureMap, kept: &[bool]) -> Vec<f32> {
+        let g = self.config.grid;
+        let ch = features.channels;
+        let mut out = vec![0.0f32; g * g * ch];
+        pooling_spans(features.width, g, &mut self.x_spans, &mut self.x_offsets);
+        pooling_spans(features.height, g, &mut self.y_spans, &mut self.y_offsets);
+        let row_len = features.width * ch;
+        // Weights of a cell sum to (Wf/G) * (Hf/G).
+        let inv_area = (g * g) as f32 / (features.width * features.height) as f32;
+        for r in 0..g {
+            let kept_row = &kept[r * g..(r + 1) * g];
+            if !kept_row.iter().any(|k| *k) {
+                continue;
+            }
+            for &(j, wy) in &self.y_spans[self.y_offsets[r]..self.y_offsets[r + 1]] {
+                let line = &features.data[j * row_len..(j + 1) * row_len];
+                for (c, _) in kept_row.iter().enumerate().filter(|(_, k)| **k) {
+                    let cell = &mut out[(r * g + c) * ch..(r * g + c + 1) * ch];
+                    for &(i, wx) in &self.x_spans[self.x_offsets[c]..self.x_offsets[c + 1]] {
+                        let wgt = wy * wx;
+                        for (o, f) in cell.iter_mut().zip(&line[i * ch..(i + 1) * ch]) {
+                            *o += wgt * f;
+                        }
+                    }
+                }
+            }
+            for (c, _) in kept_row.iter().enumerate().filter(|(_, k)| **k) {
+                for o in &mut out[(r * g + c) * ch..(r * g + c + 1) * ch] {
+                    *o *= inv_area;
+                }
+            }
+        }
+        out
+    }
+}
+
+/// For each of `grid` cells along an axis of `dim` feature pixels, the pixels it overlaps
+/// and the overlap lengths: cell `c` spans `[c*dim/grid, (c+1)*dim/grid)`, pixel `i` spans
+/// `[i, i+1)`. `spans[offsets[c]..offsets[c+1]]` lists cell `c`.
+fn pooling_spans(dim: usize, grid: usize, spans: &mut Vec<(usize, f32)>, offsets: &mut Vec<usize>) {
+    spans.clear();
+    offsets.clear();
+    offsets.push(0);
+    let step = dim as f64 / grid as f64;
+    for c in 0..grid {
+        let (s, e) = (c as f64 * step, (c + 1) as f64 * step);
+        // Both bounds lie in [0, dim].
+        let first = (s.floor() as usize).min(dim.saturating_sub(1));
+        let last = (e.ceil() as usize).min(dim);
+        for i in first..last {
+            let overlap = (e.min((i + 1) as f64) - s.max(i as f64)).max(0.0);
+            if overlap > 0.0 {
+                spans.push((i, overlap as f32));
+            }
+        }
+        offsets.push(spans.len());
+    }
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,832 @@
+//! The "lk" tracker: pyramidal Lucas-Kanade (Bouguet's formulation) on the gray image.
+//!
+//! Written by hand rather than taken from a crate: we need per-point visibility with an
+//! honest loss (forward-backward consistency, photometric error after alignment, leaving
+//! the image), it is small, deterministic and single-threaded, and imageproc has no
+//! pyramidal LK (OpenCV would be a heavy C++ dependency for one function).
+//!
+//! Per frame the tracker converts RGB to gray with integer weights and builds a Gaussian
+//! pyramid once; it keeps the previous frame's pyramid and tracks each visible point from
+//! the previous frame into the new one, coarse to fine, then back again.
+//!
+//! Lost-point rules: a point is lost when, on an update,
+//! - its window has too little texture to be tracked (the smaller eigenvalue of the
+//!   window's gradient matrix, per pixel, is below [`LkConfig::min_eigen`]) in the
+//!   previous frame (forward) or in the new frame (backward), or the solve diverges;
+//! - it leaves the image;
+//! - the mean absolute gray difference of its window after alignment exceeds
+//!   [`LkConfig::max_photometric_error`];
+//! - tracking it back from the new frame misses its previous position by more than
+//!   [`LkConfig::max_fb_error_px`].
+//!
+//! A lost point reports `visible = false` at its last good position and stays lost (it
+//! is no longer tracked) until the next reinit.
+
+use gam_core::wire::Frame;
+use gam_core::{PixelPoint, Rgb8Image};
+use serde::{Deserialize, Serialize};
+
+use super::{check_points_inside, check_rgb, LabelledPoint, TrackedPoint, Tracker, TrackerError};
+
+/// Settings of the [`LkTracker`].
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct LkConfig {
+    /// Side of the square window, pixels; an even side is rounded up to the next odd one
+    /// and sides below 3 count as 3.
+    pub window_px: u32,
+    /// Pyramid levels including the full-resolution image (at least 1); levels smaller
+    /// than the window are not built.
+    pub levels: u32,
+    /// Gauss-Newton iterations per level at most.
+    pub max_iterations: u32,
+    /// An iteration whose step is shorter than this (level pixels) ends the level.
+    pub epsilon_px: f32,
+    /// Smallest accepted eigenvalue of the window's gradient matrix divided by the
+    /// window's pixel count, (gray levels / pixel)^2; flatter windows are lost.
+    pub min_eigen: f32,
+    /// Largest accepted forward-backward round-trip error, pixels.
+    pub max_fb_error_px: f32,
+    /// Largest accepted mean absolute gray difference (0..255) of the window between
+    /// the previous and the new frame after alignment.
+    pub max_photometric_error: f32,
+}
+
+impl Default for LkConfig {
+    fn default() -> Self {
+        Self {
+            window_px: 21,
+            levels: 4,
+            max_iterations: 20,
+            epsilon_px: 0.01,
+            min_eigen: 1.0,
+            max_fb_error_px: 1.0,
+            max_photometric_error: 20.0,
+        }
+    }
+}
+
+impl LkConfig {
+    /// Half the window side: the window spans `-half..=half` around the point.
+    fn half(&self) -> usize {
+        (self.window_px as usize / 2).max(1)
+    }
+}
+
+/// Pyramidal Lucas-Kanade point tracker ("lk"); see the module rules for when a point
+/// is lost.
+#[derive(Debug)]
+pub struct LkTracker {
+    config: LkConfig,
+    /// The pyramid of the latest frame (the tracks are on it).
+    prev: Pyramid,
+    /// Buffers for the next frame's pyramid, swapped with `prev` after an update.
+    next: Pyramid,
+    initialised: bool,
+    tracks: Vec<TrackedPoint>,
+    scratch: Scratch,
+}
+
+impl LkTracker {
+    /// The tracker's name.
+    pub const NAME: &'static str = "lk";
+
+    /// A tracker with `config`, without tracks.
+    pub fn new(config: LkConfig) -> Self {
+        Self {
+            config,
+            prev: Pyramid::default(),
+            next: Pyramid::default(),
+            initialised: false,
+            tracks: Vec::new(),
+            scratch: Scratch::default(),
+        }
+    }
+
+    /// The tracker's settings.
+    pub fn config(&self) -> &LkConfig {
+        &self.config
+    }
+}
+
+impl Default for LkTracker {
+    fn default() -> Self {
+        Self::new(LkConfig::default())
+    }
+}
+
+impl Tracker for LkTracker {
+    fn name(&self) -> &str {
+        Self::NAME
+    }
+
+    fn reinit(&mut self, frame: &Frame, points: &[LabelledPoint]) -> Result<(), TrackerError> {
+        check_rgb(frame)?;
+        check_points_inside(points, frame.rgb.width_px, frame.rgb.height_px)?;
+        self.prev.build(&frame.rgb, &self.config);
+        self.tracks = points
+            .iter()
+            .map(|p| TrackedPoint { label: p.label.clone(), point: p.point, visible: true, error: 0.0 })
+            .collect();
+        self.initialised = true;
+        Ok(())
+    }
+
+    fn update(&mut self, frame: &Frame) -> Result<Vec<TrackedPoint>, TrackerError> {
+        if !self.initialised {
+            return Err(TrackerError::NotInitialised { tracker: Self::NAME.to_string() });
+        }
+        check_rgb(frame)?;
+        let (width, height) = (frame.rgb.width_px, frame.rgb.height_px);
+        let (pw, ph) = self.prev.size();
+        if (pw, ph) != (width as usize, height as usize) {
+            return Err(TrackerError::FrameSizeChanged {
+                expected_width_px: pw as u32,
+                expected_height_px: ph as u32,
+                width_px: width,
+                height_px: height,
+            });
+        }
+        self.next.build(&frame.rgb, &self.config);
+        for track in self.tracks.iter_mut().filter(|t| t.visible) {
+            let p = [track.point.x_px as f32, track.point.y_px as f32];
+            match follow(&self.config, &self.prev, &self.next, p, &mut self.scratch) {
+                Ok((q, error)) => {
+                    track.point = PixelPoint::new(f64::from(q[0]), f64::from(q[1]));
+                    track.error = error;
+                }
+                Err(lost) => {
+                    tracing::debug!(label = %track.label, stage = lost.stage, reason = ?lost.reason, "lk: point lost");
+                    track.visible = false;
+                    if let Some(error) = lost.error {
+                        track.error = error;
+                    }
+                }
+            }
+        }
+        std::mem::swap(&mut self.prev, &mut self.next);
+        Ok(self.tracks.clone())
+    }
+
+    fn points(&self) -> Vec<TrackedPoint> {
+        self.tracks.clone()
+    }
+}
+
+/// Why a point was lost.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Loss {
+    /// The window is too flat to solve for a motion.
+    LowTexture,
+    /// The point left the image.
+    LeftImage,
+    /// The solve gave a non-finite step.
+    Diverged,
+    /// The window differs too much after alignment.
+    Photometric,
+    /// The backward track misses the start.
+    ForwardBackward { error_px: f32 },
+}
+
+/// A lost point: where and why, and its photometric error if it was measured.
+#[derive(Debug)]
+struct Lost {
+    stage: &'static str,
+    reason: Loss,
+    error: Option<f32>,
+}
+
+/// Tracks `p` from `from` into `to` and back; the new position and its photometric
+/// error, or why the point is lost.
+fn follow(cfg: &LkConfig, from: &Pyramid, to: &Pyramid, p: [f32; 2], s: &mut Scratch) -> Result<([f32; 2], f32), Lost> {
+    let q = track(cfg, from, to, p, p, s).map_err(|reason| Lost { stage: "forward", reason, error: None })?;
+    let (w, h) = to.size();
+    if !PixelPoint::new(f64::from(q[0]), f64::from(q[1])).is_inside(w as u32, h as u32) {
+        return Err(Lost { stage: "forward", reason: Loss::LeftImage, error: None });
+    }
+    // `s.i` still holds the previous frame's full-resolution window around `p`.
+    let half = cfg.half();
+    sample_patch(&to.levels[0], q[0], q[1], half, &mut s.j);
+    let error = s.i.iter().zip(&s.j).map(|(a, b)| (a - b).abs()).sum::<f32>() / s.i.len().max(1) as f32;
+    if error > cfg.max_photometric_error || !error.is_finite() {
+        return Err(Lost { stage: "forward", reason: Loss::Photometric, error: error.is_finite().then_some(error) });
+    }
+    let back =
+        track(cfg, to, from, q, q, s).map_err(|reason| Lost { stage: "backward", reason, error: Some(error) })?;
+    let error_px = ((back[0] - p[0]).powi(2) + (back[1] - p[1]).powi(2)).sqrt();
+    if error_px.is_nan() || error_px > cfg.max_fb_error_px {
+        return Err(Lost { stage: "backward", reason: Loss::ForwardBackward { error_px }, error: Some(error) });
+    }
+    Ok((q, error))
+}
+
+/// Bouguet's pyramidal LK: the position in `to` of the point at `p` in `from`, starting
+/// from the full-resolution guess `guess`. On success `s.i` holds `from`'s window
+/// around `p` at full resolution.
+fn track(
+    cfg: &LkConfig,
+    from: &Pyramid,
+    to: &Pyramid,
+    p: [f32; 2],
+    guess: [f32; 2],
+    s: &mut Scratch,
+) -> Result<[f32; 2], Loss> {
+    let levels = from.levels.len().min(to.levels.len());
+    if levels == 0 {
+        return Err(Loss::LeftImage);
+    }
+    let top = levels - 1;
+    let top_scale = 1.0 / (1u32 << top) as f32;
+    let mut next = [guess[0] * top_scale, guess[1] * top_scale];
+    for level in (0..levels).rev() {
+        let scale = 1.0 / (1u32 << level) as f32;
+        let pl = [p[0] * scale, p[1] * scale];
+        next = track_level(cfg, &from.levels[level], &to.levels[level], pl, next, level == 0, s)?;
+        if level > 0 {
+            next = [next[0] * 2.0, next[1] * 2.0];
+        }
+    }
+    Ok(next)
+}
+
+/// One pyramid level: refines `next` (level pixels) for the point `p` (level pixels).
+/// A level whose window is too flat is skipped, except the last (full-resolution) one.
+fn track_level(
+    cfg: &LkConfig,
+    from: &Plane,
+    to: &Plane,
+    p: [f32; 2],
+    mut next: [f32; 2],
+    last: bool,
+    s: &mut Scratch,
+) -> Result<[f32; 2], Loss> {
+    let half = cfg.half();
+    let [gxx, gxy, gyy] = gradient_patch(from, p, half, s);
+    let n = s.i.len() as f32;
+    let det = gxx * gyy - gxy * gxy;
+    let min_eig = (gxx + gyy - ((gxx - gyy).powi(2) + 4.0 * gxy * gxy).sqrt()) / (2.0 * n);
+    if min_eig.is_nan() || min_eig < cfg.min_eigen || det.is_nan() || det <= 0.0 || !det.is_finite() {
+        return if last { Err(Loss::LowTexture) } else { Ok(next) };
+    }
+    let margin = half as f32;
+    let eps2 = cfg.epsilon_px * cfg.epsilon_px;
+    let mut prev_delta = [0.0f32; 2];
+    for k in 0..cfg.max_iterations {
+        if !next[0].is_finite() || !next[1].is_finite() {
+            return Err(Loss::Diverged);
+        }
+        if next[0] < -margin
+            || next[1] < -margin
+            || next[0] > to.w as f32 - 1.0 + margin
+            || next[1] > to.h as f32 - 1.0 + margin
+        {
+            return Err(Loss::LeftImage);
+        }
+        sample_patch(to, next[0], next[1], half, &mut s.j);
+        let (mut bx, mut by) = (0.0f32, 0.0f32);
+        for ((i, j), (ix, iy)) in s.i.iter().zip(&s.j).zip(s.ix.iter().zip(&s.iy)) {
+            let d = i - j;
+            bx += d * ix;
+            by += d * iy;
+        }
+        let delta = [(gyy * bx - gxy * by) / det, (gxx * by - gxy * bx) / det];
+        if !delta[0].is_finite() || !delta[1].is_finite() {
+            return Err(Loss::Diverged);
+        }
+        next = [next[0] + delta[0], next[1] + delta[1]];
+        if delta[0] * delta[0] + delta[1] * delta[1] <= eps2 {
+            break;
+        }
+        // Oscillating between two positions: settle in the middle.
+        if k > 0 && (delta[0] + prev_delta[0]).abs() < 0.01 && (delta[1] + prev_delta[1]).abs() < 0.01 {
+            next = [next[0] - 0.5 * delta[0], next[1] - 0.5 * delta[1]];
+            break;
+        }
+        prev_delta = delta;
+    }
+    if !next[0].is_finite() || !next[1].is_finite() {
+        return Err(Loss::Diverged);
+    }
+    Ok(next)
+}
+
+/// Samples the window around `p` of `img` into `s.i` and its Scharr gradients into
+/// `s.ix`, `s.iy`; returns the gradient matrix `[sum ix², sum ix iy, sum iy²]`.
+fn gradient_patch(img: &Plane, p: [f32; 2], half: usize, s: &mut Scratch) -> [f32; 3] {
+    let side = 2 * half + 1;
+    let ext_side = side + 2;
+    sample_patch(img, p[0], p[1], half + 1, &mut s.ext);
+    s.i.clear();
+    s.ix.clear();
+    s.iy.clear();
+    let (mut gxx, mut gxy, mut gyy) = (0.0f32, 0.0f32, 0.0f32);
+    let e = &s.ext;
+    for r in 1..=side {
+        let up = &e[(r - 1) * ext_side..r * ext_side];
+        let mid = &e[r * ext_side..(r + 1) * ext_side];
+        let down = &e[(r + 1) * ext_side..(r + 2) * ext_side];
+        for c in 1..=side {
+            let ix =
+                (3.0 * (up[c + 1] - up[c - 1]) + 10.0 * (mid[c + 1] - mid[c - 1]) + 3.0 * (down[c + 1] - down[c - 1]))
+                    / 32.0;
+            let iy =
+                (3.0 * (down[c - 1] - up[c - 1]) + 10.0 * (down[c] - up[c]) + 3.0 * (down[c + 1] - up[c + 1])) / 32.0;
+            s.i.push(mid[c]);
+            s.ix.push(ix);
+            s.iy.push(iy);
+            gxx += ix * ix;
+            gxy += ix * iy;
+            gyy += iy * iy;
+        }
+    }
+    [gxx, gxy, gyy]
+}
+
+/// Samples the `(2 half + 1)²` window of `img` centred on (`cx`, `cy`) by bilinear
+/// interpolation, row by row, replicating the border outside the image.
+fn sample_patch(img: &Plane, cx: f32, cy: f32, half: usize, out: &mut Vec<f32>) {
+    out.clear();
+    if img.w == 0 || img.h == 0 {
+        return;
+    }
+    let (fx, fy) = (cx.floor(), cy.floor());
+    let (ax, ay) = (cx - fx, cy - fy);
+    let (w00, w01, w10, w11) = ((1.0 - ax) * (1.0 - ay), ax * (1.0 - ay), (1.0 - ax) * ay, ax * ay);
+    // Saturating casts: far-away points only take the slow, clamped path.
+    let (x0, y0) = (fx as i64 - half as i64, fy as i64 - half as i64);
+    let side = 2 * half + 1;
+    let (w, h) = (img.w as i64, img.h as i64);
+    let d = &img.data;
+    if x0 >= 0 && y0 >= 0 && x0 + side as i64 + 1 <= w && y0 + side as i64 + 1 <= h {
+        let (x0, y0) = (x0 as usize, y0 as usize);
+        for r in 0..side {
+            let top = &d[(y0 + r) * img.w + x0..(y0 + r) * img.w + x0 + side + 1];
+            let bottom = &d[(y0 + r + 1) * img.w + x0..(y0 + r + 1) * img.w + x0 + side + 1];
+            for c in 0..side {
+                out.push(w00 * top[c] + w01 * top[c + 1] + w10 * bottom[c] + w11 * bottom[c + 1]);
+            }
+        }
+    } else {
+        let at = |x: i64, y: i64| d[y.clamp(0, h - 1) as usize * img.w + x.clamp(0, w - 1) as usize];
+        for r in 0..side as i64 {
+            for c in 0..side as i64 {
+                let (x, y) = (x0.saturating_add(c), y0.saturating_add(r));
+                out.push(
+                    w00 * at(x, y)
+                        + w01 * at(x.saturating_add(1), y)
+                        + w10 * at(x, y.saturating_add(1))
+                        + w11 * at(x.saturating_add(1), y.saturating_add(1)),
+                );
+            }
+        }
+    }
+}
+
+/// Reused buffers of one point's windows.
+#[derive(Debug, Default)]
+struct Scratch {
+    /// The window with a one-pixel border, for the gradients.
+    ext: Vec<f32>,
+    /// The previous frame's window.
+    i: Vec<f32>,
+    /// Its x gradient.
+    ix: Vec<f32>,
+    /// Its y gradient.
+    iy: Vec<f32>,
+    /// The new frame's window.
+    j: Vec<f32>,
+}
+
+/// A gray image, row-major, gray levels 0..255 as `f32`.
+#[derive(Debug, Clone, Default)]
+struct Plane {
+    w: usize,
+    h: usize,
+    data: Vec<f32>,
+}
+
+/// A Gaussian pyramid: level 0 is the full-resolution gray image; pixel `i` of level
+/// `l` lies at `2^l i` in full-resolution pixels (pixel centres at integers).
+#[derive(Debug, Default)]
+struct Pyramid {
+    levels: Vec<Plane>,
+    /// Buffer of the horizontal pass.
+    tmp: Vec<f32>,
+}
+
+impl Pyramid {
+    /// The full-resolution size.
+    fn size(&self) -> (usize, usize) {
+        self.levels.first().map_or((0, 0), |l| (l.w, l.h))
+    }
+
+    /// Rebuilds the pyramid from `rgb`, reusing the buffers. `rgb` must hold as many
+    /// values as its size says.
+    fn build(&mut self, rgb: &Rgb8Image, cfg: &LkConfig) {
+        let side = 2 * cfg.half() + 1;
+        let wanted = cfg.levels.max(1) as usize;
+        if self.levels.is_empty() {
+            self.levels.push(Plane::default());
+        }
+        to_gray(rgb, &mut self.levels[0]);
+        let mut count = 1;
+        while count < wanted {
+            let (w, h) = (self.levels[count - 1].w, self.levels[count - 1].h);
+            if w.div_ceil(2) < side || h.div_ceil(2) < side {
+                break;
+            }
+            if self.levels.len() <= count {
+                self.levels.push(Plane::default());
+            }
+            let (done, rest) = self.levels.split_at_mut(count);
+            downsample(&done[count - 1], &mut rest[0], &mut self.tmp);
+            count += 1;
+        }
+        self.levels.truncate(count);
+    }
+}
+
+/// RGB to gray with integer weights (ITU-R BT.601: 77, 150, 29 of 256).
+fn to_gray(rgb: &Rgb8Image, out: &mut Plane) {
+    out.w = rgb.width_px as usize;
+    out.h = rgb.height_px as usize;
+    out.data.clear();
+    out.data.extend(rgb.data.chunks_exact(3).map(|px| {
+        let g = (77 * u32::from(px[0]) + 150 * u32::from(px[1]) + 29 * u32::from(px[2]) + 128) >> 8;
+        g as f32
+    }));
+}
+
+/// Halves `src` into `dst`: a separable [1 4 6 4 1]/16 Gaussian, kept at even pixels,
+/// border replicated. `dst` is `ceil(w/2)` x `ceil(h/2)`.
+fn downsample(src: &Plane, dst: &mut Plane, tmp: &mut Vec<f32>) {
+    let (sw, sh) = (src.w, src.h);
+    let (dw, dh) = (sw.div_ceil(2), sh.div_ceil(2));
+    tmp.clear();
+    tmp.resize(dw * sh, 0.0);
+    if dw > 0 {
+        for (row, out) in src.data.chunks_exact(sw).zip(tmp.chunks_exact_mut(dw)) {
+            let at = |x: isize| row[x.clamp(0, sw as isize - 1) as usize];
+            for (i, o) in out.iter_mut().enumerate() {
+                let c = 2 * i;
+                *o = if c >= 2 && c + 2 < sw {
+                    let v = &row[c - 2..c + 3];
+                    v[0] + v[4] + 4.0 * (v[1] + v[3]) + 6.0 * v[2]
+                } else {
+                    let c = c as isize;
+                    at(c - 2) + at(c + 2) + 4.0 * (at(c - 1) + at(c + 1)) + 6.0 * at(c)
+                };
+            }
+        }
+    }
+    dst.w = dw;
+    dst.h = dh;
+    dst.data.clear();
+    dst.data.resize(dw * dh, 0.0);
+    if dw == 0 {
+        return;
+    }
+    let row = |y: isize| {
+        let y = y.clamp(0, sh as isize - 1) as usize;
+        &tmp[y * dw..(y + 1) * dw]
+    };
+    for (j, out) in dst.data.chunks_exact_mut(dw).enumerate() {
+        let r = 2 * j as isize;
+        let (a, b, c, d, e) = (row(r - 2), row(r - 1), row(r), row(r + 1), row(r + 2));
+        for (i, o) in out.iter_mut().enumerate() {
+            *o = (a[i] + e[i] + 4.0 * (b[i] + d[i]) + 6.0 * c[i]) * (1.0 / 256.0);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::test_frames::{frame, Scene};
+    use super::*;
+
+    const W: u32 = 320;
+    const H: u32 = 240;
+
+    /// Points relative to the patch's top-left corner.
+    const ON_PATCH: [(f64, f64); 4] = [(30.0, 30.0), (90.0, 30.0), (60.0, 50.0), (30.0, 70.0)];
+
+    fn scene() -> Scene {
+        Scene::new(W, H, 7, (120.0, 100.0))
+    }
+
+    fn points_at(origin: (f64, f64)) -> Vec<LabelledPoint> {
+        ON_PATCH
+            .iter()
+            .enumerate()
+            .map(|(i, (dx, dy))| LabelledPoint::new(format!("p{i}"), origin.0 + dx, origin.1 + dy))
+            .collect()
+    }
+
+    fn assert_near(tracks: &[TrackedPoint], origin: (f64, f64), tol: f64, what: &str) {
+        for (t, (dx, dy)) in tracks.iter().zip(ON_PATCH) {
+            let (ex, ey) = (origin.0 + dx, origin.1 + dy);
+            let err = ((t.point.x_px - ex).powi(2) + (t.point.y_px - ey).powi(2)).sqrt();
+            assert!(t.visible, "{what}: {} lost: {t:?}", t.label);
+            assert!(err <= tol, "{what}: {} at {:?}, expected ({ex}, {ey}), off by {err}", t.label, t.point);
+        }
+    }
+
+    #[test]
+    fn lk_follows_subpixel_translation() {
+        let scene = scene();
+        let mut origin = (90.0, 80.0);
+        let mut lk = LkTracker::default();
+        lk.reinit(&frame(0, scene.render(Some(origin), None)), &points_at(origin)).unwrap();
+        for k in 1..=10 {
+            origin = (origin.0 + 2.5, origin.1 - 1.25);
+            let tracks = lk.update(&frame(k, scene.render(Some(origin), None))).unwrap();
+            assert_eq!(tracks.len(), 4);
+            assert_near(&tracks, origin, 0.3, &format!("frame {k}"));
+            assert!(tracks.iter().all(|t| t.error < 5.0), "{tracks:?}");
+        }
+        assert_eq!(lk.points(), lk.tracks);
+    }
+
+    #[test]
+    fn lk_follows_multi_pixel_jumps_through_the_pyramid() {
+        let scene = scene();
+        let mut origin = (80.0, 70.0);
+        let mut lk = LkTracker::default();
+        lk.reinit(&frame(0, scene.render(Some(origin), None)), &points_at(origin)).unwrap();
+        for (k, jump) in [(12.0, 0.0), (-8.0, 9.0), (10.5, -11.25), (0.0, -12.0)].into_iter().enumerate() {
+            origin = (origin.0 + jump.0, origin.1 + jump.1);
+            let tracks = lk.update(&frame(k as u64 + 1, scene.render(Some(origin), None))).unwrap();
+            assert_near(&tracks, origin, 0.3, &format!("jump {jump:?}"));
+        }
+    }
+
+    #[test]
+    fn lk_single_level_cannot_follow_a_big_jump() {
+        // The pyramid is what makes the 12 px jump trackable: without it the point is
+        // lost (or would be wrong), never silently visible at a wrong place.
+        let scene = scene();
+        let origin = (80.0, 70.0);
+        let mut lk = LkTracker::new(LkConfig { levels: 1, ..LkConfig::default() });
+        lk.reinit(&frame(0, scene.render(Some(origin), None)), &points_at(origin)).unwrap();
+        let moved = (origin.0 + 12.0, origin.1);
+        let tracks = lk.update(&frame(1, scene.render(Some(moved), None))).unwrap();
+        for (t, (dx, dy)) in tracks.iter().zip(ON_PATCH) {
+            let err = ((t.point.x_px - moved.0 - dx).powi(2) + (t.point.y_px - moved.1 - dy).powi(2)).sqrt();
+            assert!(!t.visible || err < 0.5, "{t:?} visible but {err} px off");
+        }
+    }
+
+    #[test]
+    fn lk_loses_point_under_flat_occluder_and_stays_lost() {
+        let scene = scene();
+        let mut origin = (90.0, 80.0);
+        let mut lk = LkTracker::default();
+        lk.reinit(&frame(0, scene.render(Some(origin), None)), &points_at(origin)).unwrap();
+        for k in 1..=2 {
+            origin = (origin.0 + 1.5, origin.1 + 0.5);
+            lk.update(&frame(k, scene.render(Some(origin), None))).unwrap();
+        }
+        let last_good = lk.points();
+        // A flat red occluder over p2 (patch (60, 50)) only.
+        let occ = (origin.0 + 45.0, origin.1 + 38.0, origin.0 + 75.0, origin.1 + 62.0);
+        origin = (origin.0 + 1.5, origin.1 + 0.5);
+        let tracks = lk.update(&frame(3, scene.render(Some(origin), Some(occ)))).unwrap();
+        assert!(!tracks[2].visible, "occluded point still visible: {:?}", tracks[2]);
+        assert_eq!(tracks[2].point, last_good[2].point, "a lost point keeps its last good position");
+        for i in [0, 1, 3] {
+            assert!(tracks[i].visible, "{:?}", tracks[i]);
+        }
+        // The occluder goes away: the lost point stays lost, the others go on.
+        for k in 4..=6 {
+            origin = (origin.0 + 1.5, origin.1 + 0.5);
+            let tracks = lk.update(&frame(k, scene.render(Some(origin), None))).unwrap();
+            assert!(!tracks[2].visible, "frame {k}: {:?}", tracks[2]);
+            assert_eq!(tracks[2].point, last_good[2].point);
+            assert!(tracks[2].error.is_finite());
+            for i in [0, 1, 3] {
+                let (dx, dy) = ON_PATCH[i];
+                let err = ((tracks[i].point.x_px - origin.0 - dx).powi(2)
+                    + (tracks[i].point.y_px - origin.1 - dy).powi(2))
+                .sqrt();
+                assert!(tracks[i].visible && err < 0.3, "frame {k}: {:?} off by {err}", tracks[i]);
+            }
+        }
+        assert!(!lk.points()[2].visible);
+    }
+
+    #[test]
+    fn lk_loses_points_when_the_patch_vanishes() {
+        let scene = scene();
+        let origin = (90.0, 80.0);
+        let mut lk = LkTracker::default();
+        lk.reinit(&frame(0, scene.render(Some(origin), None)), &points_at(origin)).unwrap();
+        let tracks = lk.update(&frame(1, scene.render(None, None))).unwrap();
+        assert!(tracks.iter().all(|t| !t.visible), "{tracks:?}");
+        // It comes back: the points stay lost until reinit.
+        let tracks = lk.update(&frame(2, scene.render(Some(origin), None))).unwrap();
+        assert!(tracks.iter().all(|t| !t.visible), "{tracks:?}");
+        lk.reinit(&frame(3, scene.render(Some(origin), None)), &points_at(origin)).unwrap();
+        assert!(lk.points().iter().all(|t| t.visible));
+    }
+
+    #[test]
+    fn lk_point_leaving_the_image_becomes_not_visible() {
+        let scene = scene();
+        let mut origin = (150.0, 80.0);
+        let mut lk = LkTracker::default();
+        let start = LabelledPoint::new("object", origin.0 + 90.0, origin.1 + 50.0);
+        lk.reinit(&frame(0, scene.render(Some(origin), None)), std::slice::from_ref(&start)).unwrap();
+        let mut was_lost = false;
+        for k in 1..=20 {
+            origin.0 += 7.0;
+            let truth = (origin.0 + 90.0, origin.1 + 50.0);
+            let t = lk.update(&frame(k, scene.render(Some(origin), None))).unwrap().remove(0);
+            if was_lost {
+                assert!(!t.visible, "frame {k}: a lost point came back: {t:?}");
+            }
+            if t.visible {
+                assert!((t.point.x_px - truth.0).abs() < 0.5 && (t.point.y_px - truth.1).abs() < 0.5, "{k}: {t:?}");
+                assert!(t.point.is_inside(W, H));
+            } else {
+                was_lost = true;
+            }
+            if truth.0 > f64::from(W) - 0.5 {
+                assert!(!t.visible, "frame {k}: true x {} is off the image but {t:?}", truth.0);
+            }
+        }
+        assert!(was_lost);
+    }
+
+    #[test]
+    fn lk_flat_region_is_lost_not_frozen() {
+        let flat = gam_core::Rgb8Image::filled(W, H, 90);
+        let mut lk = LkTracker::default();
+        lk.reinit(&frame(0, flat.clone()), &[LabelledPoint::new("destination", 100.0, 100.0)]).unwrap();
+        let tracks = lk.update(&frame(1, flat)).unwrap();
+        assert!(!tracks[0].visible, "{tracks:?}");
+    }
+
+    #[test]
+    fn lk_reinit_replaces_all_tracks() {
+        let scene = scene();
+        let origin = (90.0, 80.0);
+        let mut lk = LkTracker::default();
+        lk.reinit(&frame(0, scene.render(Some(origin), None)), &points_at(origin)).unwrap();
+        // Lose them all, then reinit with other labels.
+        lk.update(&frame(1, scene.render(None, None))).unwrap();
+        let new = [LabelledPoint::new("object", 150.0, 130.0), LabelledPoint::new("destination", 20.0, 20.0)];
+        lk.reinit(&frame(2, scene.render(Some(origin), None)), &new).unwrap();
+        let pts = lk.points();
+        assert_eq!(pts.len(), 2);
+        assert_eq!(pts.iter().map(|p| p.label.as_str()).collect::<Vec<_>>(), ["object", "destination"]);
+        for (p, n) in pts.iter().zip(&new) {
+            assert_eq!(p.point, n.point);
+            assert!(p.visible);
+            assert_eq!(p.error, 0.0);
+        }
+        let tracks = lk.update(&frame(3, scene.render(Some(origin), None))).unwrap();
+        assert_eq!(tracks.len(), 2);
+        assert!(tracks.iter().all(|t| t.visible), "{tracks:?}");
+        // An empty reinit clears the tracks.
+        lk.reinit(&frame(4, scene.render(Some(origin), None)), &[]).unwrap();
+        assert!(lk.points().is_empty());
+        assert!(lk.update(&frame(5, scene.render(Some(origin), None))).unwrap().is_empty());
+    }
+
+    #[test]
+    fn lk_errors_leave_the_tracks_alone() {
+        let scene = scene();
+        let origin = (90.0, 80.0);
+        let mut lk = LkTracker::default();
+        let f0 = frame(0, scene.render(Some(origin), None));
+        assert!(matches!(lk.update(&f0), Err(TrackerError::NotInitialised { .. })));
+        lk.reinit(&f0, &points_at(origin)).unwrap();
+        let before = lk.points();
+        let outside = [LabelledPoint::new("object", 10.0, 10.0), LabelledPoint::new("destination", 320.0, 10.0)];
+        let err = lk.reinit(&f0, &outside).unwrap_err();
+        assert!(matches!(err, TrackerError::PointOutsideFrame { ref label, .. } if label == "destination"), "{err}");
+        assert_eq!(lk.points(), before);
+        let small = frame(1, Scene::new(160, 120, 7, (40.0, 40.0)).render(None, None));
+        assert!(matches!(lk.update(&small), Err(TrackerError::FrameSizeChanged { width_px: 160, .. })));
+        let mut broken = f0.clone();
+        broken.rgb.data.pop();
+        assert!(matches!(lk.update(&broken), Err(TrackerError::MalformedFrame(_))));
+        assert_eq!(lk.points(), before);
+        // Still tracking from f0.
+        let moved = (origin.0 + 2.0, origin.1 + 1.0);
+        assert_near(&lk.update(&frame(2, scene.render(Some(moved), None))).unwrap(), moved, 0.3, "after errors");
+    }
+
+    #[test]
+    fn lk_is_deterministic() {
+        let scene = scene();
+        let run = || {
+            let mut origin = (90.0, 80.0);
+            let mut lk = LkTracker::default();
+            lk.reinit(&frame(0, scene.render(Some(origin), None)), &points_at(origin)).unwrap();
+            let mut all = Vec::new();
+            for k in 1..=3 {
+                origin = (origin.0 + 3.3, origin.1 + 1.7);
+                all.push(lk.update(&frame(k, scene.render(Some(origin), None))).unwrap());
+            }
+            all
+        };
+        assert_eq!(run(), run());
+    }
+
+    #[test]
+    fn pyramid_levels_and_gray() {
+        let mut rgb = gam_core::Rgb8Image::filled(101, 64, 200);
+        rgb.put(0, 0, [255, 255, 255]);
+        rgb.put(1, 0, [0, 0, 0]);
+        let mut pyr = Pyramid::default();
+        pyr.build(&rgb, &LkConfig::default());
+        assert_eq!(pyr.levels[0].data[0], 255.0);
+        assert_eq!(pyr.levels[0].data[1], 0.0);
+        assert_eq!(pyr.levels[0].data[2], 200.0);
+        let sizes: Vec<_> = pyr.levels.iter().map(|l| (l.w, l.h)).collect();
+        // 101x64 -> 51x32 -> 26x16 (16 < 21: not built).
+        assert_eq!(sizes, [(101, 64), (51, 32)]);
+        assert!((pyr.levels[1].data[51 * 20 + 30] - 200.0).abs() < 1e-3);
+        // Rebuilding with a bigger image reuses the buffers.
+        pyr.build(&gam_core::Rgb8Image::filled(640, 480, 10), &LkConfig::default());
+        assert_eq!(pyr.levels.len(), 4);
+        assert_eq!((pyr.levels[3].w, pyr.levels[3].h), (80, 60));
+    }
+
+    #[test]
+    fn sample_patch_interpolates_and_replicates_the_border() {
+        let plane = Plane { w: 4, h: 3, data: (0..12).map(|v| v as f32).collect() };
+        let mut out = Vec::new();
+        sample_patch(&plane, 1.5, 1.0, 0, &mut out);
+        assert_eq!(out, [5.5]);
+        sample_patch(&plane, 0.0, 0.0, 1, &mut out);
+        assert_eq!(out, [0.0, 0.0, 1.0, 0.0, 0.0, 1.0, 4.0, 4.0, 5.0]);
+        sample_patch(&plane, 1e9, f32::NAN, 1, &mut out);
+        assert_eq!(out.len(), 9);
+    }
+
+    #[test]
+    #[ignore = "timing; run in release with --ignored --nocapture"]
+    fn lk_timing() {
+        let scene = Scene::new(640, 480, 11, (200.0, 160.0));
+        let frames: Vec<_> = (0..41)
+            .map(|k| {
+                let o = (200.0 + 1.7 * k as f64, 150.0 + 0.6 * k as f64);
+                frame(k, scene.render(Some(o), None))
+            })
+            .collect();
+        let pts: Vec<_> = [(250.0, 200.0), (330.0, 220.0), (280.0, 260.0), (360.0, 270.0)]
+            .iter()
+            .enumerate()
+            .map(|(i, &(x, y))| LabelledPoint::new(format!("p{i}"), x, y))
+            .collect();
+        let mut lk = LkTracker::default();
+        lk.reinit(&frames[0], &pts).unwrap();
+        let mut ms = Vec::new();
+        for f in &frames[1..] {
+            let t0 = std::time::Instant::now();
+            let tracks = lk.update(f).unwrap();
+            ms.push(t0.elapsed().as_secs_f64() * 1e3);
+            assert!(tracks.iter().all(|t| t.visible), "{tracks:?}");
+        }
+        ms.sort_by(f64::total_cmp);
+        eprintln!(
+            "lk_timing: update of 4 points on 640x480: median {:.3} ms, min {:.3} ms, max {:.3} ms",
+            ms[ms.len() / 2],
+            ms[0],
+            ms[ms.len() - 1]
+        );
+    }
+}
+#[cfg(test)]
+mod dbg_tests {
+    use super::super::test_frames::{frame, Scene};
+    use super::*;
+    #[test]
+    fn dbg_occ() {
+        let scene = Scene::new(320, 240, 7, (120.0, 100.0));
+        let cfg = LkConfig::default();
+        let o = (93.0, 81.0);
+        let occ = (o.0 + 45.0, o.1 + 38.0, o.0 + 75.0, o.1 + 62.0);
+        let f0 = frame(0, scene.render(Some(o), None));
+        let f1 = frame(1, scene.render(Some((o.0 + 1.5, o.1 + 0.5)), Some(occ)));
+        let mut a = Pyramid::default();
+        let mut b = Pyramid::default();
+        a.build(&f0.rgb, &cfg);
+        b.build(&f1.rgb, &cfg);
+        let mut s = Scratch::default();
+        let p = [(o.0 + 60.0) as f32, (o.1 + 50.0) as f32];
+        let q = track(&cfg, &a, &b, p, p, &mut s);
+        eprintln!("fwd {q:?}");
+        let q = q.unwrap();
+        let back = track(&cfg, &b, &a, q, q, &mut s);
+        eprintln!("back {back:?}");
+        let mut s2 = Scratch::default();
+        for l in 0..4 {
+            let sc = 1.0 / (1 << l) as f32;
+            let g = gradient_patch(&b.levels[l], [q[0] * sc, q[1] * sc], 10, &mut s2);
+            eprintln!("level {l} G {g:?}");
+        }
+    }
+}

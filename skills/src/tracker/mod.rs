@@ -1,0 +1,211 @@
+//! Point trackers: they follow labelled pixel points (the prompts of the GAM skill, such
+//! as "object" and "destination") from frame to frame and say honestly when a point is
+//! lost.
+//!
+//! This module owns the [`Tracker`] trait, its point and error types, and the built-in
+//! trackers: [`LkTracker`] ("lk"), a pyramidal Lucas-Kanade tracker on the RGB pixels,
+//! and [`SimTruthTracker`] ("sim-truth"), which follows the simulator's instance ids, for
+//! ablations. [`by_name`] builds one from its name. Reinit replaces all tracks of a
+//! tracker with new labelled points (DESIGN.md §5).
+
+mod lk;
+mod sim_truth;
+#[cfg(test)]
+mod test_frames;
+
+pub use lk::{LkConfig, LkTracker};
+pub use sim_truth::SimTruthTracker;
+
+use gam_core::wire::Frame;
+use gam_core::PixelPoint;
+use serde::{Deserialize, Serialize};
+
+/// The names [`by_name`] knows.
+pub const KNOWN_TRACKERS: [&str; 2] = [LkTracker::NAME, SimTruthTracker::NAME];
+
+/// A point given to a tracker, with the target role it belongs to ("object", "destination").
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LabelledPoint {
+    /// The role of the point; several points may share one.
+    pub label: String,
+    /// Where the point is on the frame given to [`Tracker::reinit`].
+    pub point: PixelPoint,
+}
+
+impl LabelledPoint {
+    /// A labelled point at (`x_px`, `y_px`).
+    pub fn new(label: impl Into<String>, x_px: f64, y_px: f64) -> Self {
+        Self { label: label.into(), point: PixelPoint::new(x_px, y_px) }
+    }
+}
+
+/// A tracked point as of the tracker's latest frame.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrackedPoint {
+    /// The label it was given at reinit.
+    pub label: String,
+    /// Where the point is; for a point that is not visible, where it was last seen.
+    pub point: PixelPoint,
+    /// Whether the tracker sees the point on the latest frame. A point that is not
+    /// visible must not be used as if its position were current.
+    pub visible: bool,
+    /// The tracker's residual for the point, always finite. "lk": mean absolute
+    /// gray-level difference (0..255) of the window after alignment, from the latest
+    /// update that measured it (0 at reinit). "sim-truth": pixels between the predicted
+    /// position and the instance pixel used (0 when the prediction lies on the instance).
+    pub error: f32,
+}
+
+/// What went wrong in a tracker.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum TrackerError {
+    /// [`by_name`] got a name it does not know.
+    #[error("unknown tracker {name:?}; known trackers: {known}")]
+    UnknownTracker {
+        /// The name asked for.
+        name: String,
+        /// The known names, comma separated.
+        known: String,
+    },
+    /// A point given at reinit is not on the frame (or is not finite).
+    #[error("point {label:?} at ({x_px}, {y_px}) px is outside the {width_px}x{height_px} frame")]
+    PointOutsideFrame {
+        /// The point's label.
+        label: String,
+        /// Its x coordinate.
+        x_px: f64,
+        /// Its y coordinate.
+        y_px: f64,
+        /// Width of the frame.
+        width_px: u32,
+        /// Height of the frame.
+        height_px: u32,
+    },
+    /// The tracker needs instance ids and the frame has none.
+    #[error("tracker {tracker:?} needs instance ids in the frame and frame {seq} has none")]
+    NoInstanceIds {
+        /// The tracker's name.
+        tracker: String,
+        /// The frame's sequence number.
+        seq: u64,
+    },
+    /// [`Tracker::update`] was called before any [`Tracker::reinit`].
+    #[error("tracker {tracker:?} is not initialised: call reinit first")]
+    NotInitialised {
+        /// The tracker's name.
+        tracker: String,
+    },
+    /// The frame's size differs from the frame the tracks are on.
+    #[error("frame size changed from {expected_width_px}x{expected_height_px} to {width_px}x{height_px}; reinit")]
+    FrameSizeChanged {
+        /// Width of the tracker's frames.
+        expected_width_px: u32,
+        /// Height of the tracker's frames.
+        expected_height_px: u32,
+        /// Width of the new frame.
+        width_px: u32,
+        /// Height of the new frame.
+        height_px: u32,
+    },
+    /// An image of the frame does not hold as many values as its size says, or the
+    /// instance image's size differs from the RGB image's.
+    #[error("malformed frame: {0}")]
+    MalformedFrame(String),
+}
+
+/// A point tracker. Trackers are deterministic: the same frames and points give the
+/// same tracks.
+pub trait Tracker: Send {
+    /// The tracker's name, as [`by_name`] knows it.
+    fn name(&self) -> &str;
+
+    /// Replaces all tracks with new labelled points on `frame`. On error the tracker
+    /// keeps its previous tracks.
+    fn reinit(&mut self, frame: &Frame, points: &[LabelledPoint]) -> Result<(), TrackerError>;
+
+    /// Follows the tracks into `frame`, in the order they were given at reinit. On
+    /// error the tracker keeps its previous tracks and frame.
+    fn update(&mut self, frame: &Frame) -> Result<Vec<TrackedPoint>, TrackerError>;
+
+    /// The current tracks without a new frame (empty before the first reinit).
+    fn points(&self) -> Vec<TrackedPoint>;
+}
+
+/// A tracker with its default configuration, by name: "lk" or "sim-truth".
+pub fn by_name(name: &str) -> Result<Box<dyn Tracker>, TrackerError> {
+    match name {
+        LkTracker::NAME => Ok(Box::new(LkTracker::new(LkConfig::default()))),
+        SimTruthTracker::NAME => Ok(Box::new(SimTruthTracker::new())),
+        _ => Err(TrackerError::UnknownTracker { name: name.to_string(), known: KNOWN_TRACKERS.join(", ") }),
+    }
+}
+
+/// Checks that every point lies on a `width_px` x `height_px` frame.
+fn check_points_inside(points: &[LabelledPoint], width_px: u32, height_px: u32) -> Result<(), TrackerError> {
+    match points.iter().find(|p| !p.point.is_inside(width_px, height_px)) {
+        Some(p) => Err(TrackerError::PointOutsideFrame {
+            label: p.label.clone(),
+            x_px: p.point.x_px,
+            y_px: p.point.y_px,
+            width_px,
+            height_px,
+        }),
+        None => Ok(()),
+    }
+}
+
+/// Checks that the RGB image holds as many values as its size says.
+fn check_rgb(frame: &Frame) -> Result<(), TrackerError> {
+    let rgb = &frame.rgb;
+    let expected = rgb.pixel_count() * gam_core::Rgb8Image::CHANNELS;
+    if rgb.data.len() != expected {
+        return Err(TrackerError::MalformedFrame(format!(
+            "rgb {}x{} needs {expected} values, has {}",
+            rgb.width_px,
+            rgb.height_px,
+            rgb.data.len()
+        )));
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn by_name_builds_the_known_trackers() {
+        for name in KNOWN_TRACKERS {
+            let tracker = by_name(name).unwrap();
+            assert_eq!(tracker.name(), name);
+            assert!(tracker.points().is_empty());
+        }
+    }
+
+    #[test]
+    fn by_name_error_lists_the_known_names() {
+        let err = by_name("cotracker").err().unwrap();
+        assert!(matches!(err, TrackerError::UnknownTracker { .. }));
+        let msg = err.to_string();
+        assert!(msg.contains("\"cotracker\""), "{msg}");
+        assert!(msg.contains("lk") && msg.contains("sim-truth"), "{msg}");
+    }
+
+    #[test]
+    fn tracked_point_round_trips_through_json() {
+        let p = TrackedPoint { label: "object".into(), point: PixelPoint::new(1.5, -0.25), visible: false, error: 3.5 };
+        let json = serde_json::to_string(&p).unwrap();
+        assert_eq!(serde_json::from_str::<TrackedPoint>(&json).unwrap(), p);
+        let l = LabelledPoint::new("destination", 2.0, 3.0);
+        assert_eq!(serde_json::from_str::<LabelledPoint>(&serde_json::to_string(&l).unwrap()).unwrap(), l);
+    }
+
+    #[test]
+    fn check_points_inside_names_the_point() {
+        let pts = [LabelledPoint::new("a", 0.0, 0.0), LabelledPoint::new("b", 10.0, 0.0)];
+        assert!(check_points_inside(&pts[..1], 10, 10).is_ok());
+        let err = check_points_inside(&pts, 10, 10).unwrap_err();
+        assert!(matches!(err, TrackerError::PointOutsideFrame { ref label, .. } if label == "b"), "{err}");
+        assert!(check_points_inside(&[LabelledPoint::new("n", f64::NAN, 1.0)], 10, 10).is_err());
+    }
+}

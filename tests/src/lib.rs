@@ -1,0 +1,98 @@
+//! Helpers for the end-to-end tests: build and start `gam` processes, pick free
+//! loopback ports, and stop children when a test ends (also when it fails).
+
+use std::net::TcpListener;
+use std::path::PathBuf;
+use std::process::{Child, Command, Stdio};
+use std::sync::OnceLock;
+use std::time::Duration;
+
+use gam_core::bus::{self, BusConfig};
+use gam_core::keys::KeySpace;
+
+/// The `gam` binary of this build, built on first use (`cargo test --workspace` has
+/// usually built it already; this makes `cargo test -p gam-tests` work alone too).
+pub fn gam_bin() -> PathBuf {
+    static BIN: OnceLock<PathBuf> = OnceLock::new();
+    BIN.get_or_init(|| {
+        let exe = std::env::current_exe().unwrap_or_default();
+        // target/<profile>/deps/<test>  ->  target/<profile>
+        let dir = exe.parent().and_then(|p| p.parent()).map(PathBuf::from).unwrap_or_default();
+        let release = dir.file_name().is_some_and(|n| n == "release");
+        let mut cmd = Command::new(env!("CARGO"));
+        cmd.args(["build", "-q", "-p", "gam-orchestrator", "--bin", "gam"]);
+        if release {
+            cmd.arg("--release");
+        }
+        let status = cmd.current_dir(env!("CARGO_MANIFEST_DIR")).status();
+        assert!(status.is_ok_and(|s| s.success()), "building the gam binary failed");
+        dir.join(format!("gam{}", std::env::consts::EXE_SUFFIX))
+    })
+    .clone()
+}
+
+/// A loopback TCP port that was free a moment ago.
+pub fn free_port() -> u16 {
+    TcpListener::bind("127.0.0.1:0").and_then(|l| l.local_addr()).map(|a| a.port()).unwrap_or(0)
+}
+
+/// A child process that is killed when dropped.
+#[derive(Debug)]
+pub struct ChildGuard {
+    pub child: Child,
+}
+
+impl ChildGuard {
+    /// Kills the process now and waits for it.
+    pub fn kill(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+
+    /// Whether it is still running.
+    pub fn is_running(&mut self) -> bool {
+        matches!(self.child.try_wait(), Ok(None))
+    }
+}
+
+impl Drop for ChildGuard {
+    fn drop(&mut self) {
+        self.kill();
+    }
+}
+
+/// Starts `gam <args>` with its logs on this test's stderr.
+pub fn spawn_gam(args: &[&str]) -> ChildGuard {
+    let child = Command::new(gam_bin())
+        .args(args)
+        .env("RUST_LOG", "info,zenoh=warn,k=warn")
+        .stdin(Stdio::null())
+        .stdout(Stdio::inherit())
+        .stderr(Stdio::inherit())
+        .spawn();
+    match child {
+        Ok(child) => ChildGuard { child },
+        Err(e) => panic!("starting {}: {e}", gam_bin().display()),
+    }
+}
+
+/// Starts `gam serve world` listening on a fresh loopback port; returns the child and
+/// the port.
+pub fn spawn_world(namespace: &str) -> (ChildGuard, u16) {
+    let port = free_port();
+    let listen = format!("tcp/127.0.0.1:{port}");
+    let child = spawn_gam(&["serve", "world", "--listen", &listen, "--namespace", namespace]);
+    (child, port)
+}
+
+/// A client session connected to loopback `port`, once the world there is alive.
+pub async fn connect_and_wait_world(port: u16, keys: &KeySpace) -> zenoh::Session {
+    let session = match bus::open(&BusConfig::connect_to(port)).await {
+        Ok(s) => s,
+        Err(e) => panic!("opening a client session to port {port}: {e}"),
+    };
+    if let Err(e) = bus::wait_alive(&session, &keys.alive("world"), Duration::from_secs(60)).await {
+        panic!("the world on port {port} never came up: {e}");
+    }
+    session
+}
