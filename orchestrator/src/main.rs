@@ -32,6 +32,8 @@ enum Command {
 enum Serve {
     /// The embedded tabletop world (camera, robot, simulator keys).
     World(commands::serve::WorldArgs),
+    /// The GAM skill (goal / feedback / result / cancel) and its tracker service.
+    Skill(commands::serve::SkillArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -51,6 +53,7 @@ fn main() -> Result<()> {
     let cli = Cli::parse();
     match cli.command {
         Command::Serve { what: Serve::World(args) } => commands::serve::world(args),
+        Command::Serve { what: Serve::Skill(args) } => commands::serve::skill(args),
         Command::Bench { what: Bench::Render(args) } => commands::bench::render(args),
         Command::Demo(args) => commands::demo::run(args),
     }

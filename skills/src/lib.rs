@@ -8,6 +8,7 @@
 //! serves any [`Skill`](crate) over zenoh.
 
 pub mod action;
+pub mod gam;
 pub mod grounder;
 pub mod head;
 pub mod observation;

@@ -129,9 +129,13 @@ impl Default for ObservationConfig {
 /// (`data[(y * width + x) * channels + k]`).
 #[derive(Clone, PartialEq)]
 pub struct FeatureMap {
+    /// Feature pixels per row.
     pub width: usize,
+    /// Feature rows.
     pub height: usize,
+    /// Channels `C` per feature pixel.
     pub channels: usize,
+    /// `width * height * channels` values, HWC.
     pub data: Vec<f32>,
 }
 
@@ -284,33 +288,92 @@ impl Observation {
 /// Why an observation could not be built.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ObservationError {
+    /// The builder's config cannot work (for example `grid = 0`).
     #[error("observation config: {0}")]
     InvalidConfig(String),
-    #[error("camera `{camera}`: intrinsics are invalid (need finite fx, fy > 0, cx, cy and a non-empty image)")]
-    InvalidIntrinsics { camera: String },
+    /// The camera's intrinsics or extrinsics are not usable.
+    #[error("camera `{camera}`: intrinsics are invalid (need finite fx, fy > 0, cx, cy, a non-empty image and a finite pose)")]
+    InvalidIntrinsics {
+        /// The camera's name.
+        camera: String,
+    },
+    /// The depth map's size differs from the image size of the intrinsics.
     #[error(
         "depth map is {depth_width_px}x{depth_height_px} but the intrinsics of camera `{camera}` are \
          {intrinsics_width_px}x{intrinsics_height_px}"
     )]
     DepthSizeMismatch {
+        /// The camera's name.
         camera: String,
+        /// Depth map width.
         depth_width_px: u32,
+        /// Depth map height.
         depth_height_px: u32,
+        /// Image width of the intrinsics.
         intrinsics_width_px: u32,
+        /// Image height of the intrinsics.
         intrinsics_height_px: u32,
     },
+    /// The depth map's data does not match its size.
     #[error("depth map {width_px}x{height_px} needs {expected} values, has {got}")]
-    DepthDataLength { width_px: u32, height_px: u32, expected: usize, got: usize },
+    DepthDataLength {
+        /// Depth map width.
+        width_px: u32,
+        /// Depth map height.
+        height_px: u32,
+        /// `width_px * height_px`.
+        expected: usize,
+        /// Values present.
+        got: usize,
+    },
+    /// The feature map has no pixels or no channels.
     #[error("feature map is empty ({width}x{height}x{channels})")]
-    EmptyFeatureMap { width: usize, height: usize, channels: usize },
+    EmptyFeatureMap {
+        /// Feature map width.
+        width: usize,
+        /// Feature map height.
+        height: usize,
+        /// Channels per feature pixel.
+        channels: usize,
+    },
+    /// The feature map's data does not match its size.
     #[error("feature map {width}x{height}x{channels} needs {expected} values, has {got}")]
-    FeatureDataLength { width: usize, height: usize, channels: usize, expected: usize, got: usize },
+    FeatureDataLength {
+        /// Feature map width.
+        width: usize,
+        /// Feature map height.
+        height: usize,
+        /// Channels per feature pixel.
+        channels: usize,
+        /// `width * height * channels`.
+        expected: usize,
+        /// Values present.
+        got: usize,
+    },
+    /// More objects than object slots.
     #[error("{given} objects for {max} object slots")]
-    TooManyObjects { given: usize, max: usize },
+    TooManyObjects {
+        /// Objects given.
+        given: usize,
+        /// `max_objects` of the config.
+        max: usize,
+    },
+    /// A grounded object's boxes are not usable.
     #[error("object slot {slot} (`{role}`): {reason}")]
-    InvalidObject { slot: usize, role: String, reason: String },
+    InvalidObject {
+        /// The object's slot.
+        slot: usize,
+        /// The object's role.
+        role: String,
+        /// What is wrong.
+        reason: String,
+    },
+    /// A joint position or gripper width is NaN or infinite.
     #[error("state history: {what} is not finite")]
-    NonFiniteState { what: &'static str },
+    NonFiniteState {
+        /// Which input field.
+        what: &'static str,
+    },
 }
 
 /// Offsets of the fields of the descriptor `z_i` for `F` Fourier frequencies.
@@ -501,9 +564,8 @@ pub fn crop_points_in_box(
     let a0 = m.column(2) - ax * intr.cx_px - ay * intr.cy_px;
     for row in r0..=r1 {
         let base = a0 + ay * row as f64;
-        let line = &depth.data[row * stride..row * stride + width];
-        for col in c0..=c1 {
-            let d = line[col];
+        let line = &depth.data[row * stride + c0..=row * stride + c1];
+        for (col, &d) in (c0..).zip(line) {
             if d.is_nan() || d <= 0.0 || d.is_infinite() {
                 continue;
             }
@@ -559,12 +621,7 @@ impl ObservationBuilder {
 
     /// Per-cell fraction (`G*G`, row-major) of pixels covered by the robot silhouette at
     /// `q_rad`, `gripper_width_m`, seen by `camera`. All zeros for invalid intrinsics.
-    pub fn silhouette_cover(
-        &mut self,
-        camera: &CameraModel,
-        q_rad: &[f64; ARM_DOF],
-        gripper_width_m: f64,
-    ) -> Vec<f32> {
+    pub fn silhouette_cover(&mut self, camera: &CameraModel, q_rad: &[f64; ARM_DOF], gripper_width_m: f64) -> Vec<f32> {
         self.compute_silhouette(camera, q_rad, gripper_width_m);
         self.sil_cover.iter().map(|&v| v as f32).collect()
     }

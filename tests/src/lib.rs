@@ -96,3 +96,33 @@ pub async fn connect_and_wait_world(port: u16, keys: &KeySpace) -> zenoh::Sessio
     }
     session
 }
+
+/// Starts `gam serve skill` listening on a fresh port, connected to the world on
+/// `world_port`, with extra arguments; returns the child and its port.
+pub fn spawn_skill(namespace: &str, world_port: u16, extra: &[&str]) -> (ChildGuard, u16) {
+    let port = free_port();
+    let listen = format!("tcp/127.0.0.1:{port}");
+    let connect = format!("tcp/127.0.0.1:{world_port}");
+    let mut args = vec!["serve", "skill", "--listen", &listen, "--connect", &connect, "--namespace", namespace];
+    args.extend_from_slice(extra);
+    (spawn_gam(&args), port)
+}
+
+/// A client session connected to several loopback ports.
+pub async fn connect_to_ports(ports: &[u16]) -> zenoh::Session {
+    let cfg =
+        BusConfig { connect: ports.iter().map(|p| format!("tcp/127.0.0.1:{p}")).collect(), ..BusConfig::default() };
+    match bus::open(&cfg).await {
+        Ok(s) => s,
+        Err(e) => panic!("opening a client session to {ports:?}: {e}"),
+    }
+}
+
+/// The pixel where a base-frame point projects in a frame.
+pub fn project(frame: &gam_core::wire::Frame, p: [f64; 3]) -> gam_core::PixelPoint {
+    let cam = frame.camera();
+    match cam.project_base(&gam_core::nalgebra::Point3::new(p[0], p[1], p[2])) {
+        Some((px, _)) => px,
+        None => panic!("{p:?} does not project into the camera"),
+    }
+}

@@ -44,3 +44,109 @@ pub fn world(args: WorldArgs) -> Result<()> {
         Ok(())
     })
 }
+
+/// Which grounder, tracker and head the skill runs, and its noise.
+#[derive(Debug, Clone, clap::Args)]
+pub struct SkillComponents {
+    /// Grounder: `sim-truth`, or `remote=<key>` for a WildDet3D-style service.
+    #[arg(long, default_value = "sim-truth")]
+    pub grounder: String,
+    /// Point tracker: `lk` (pixels) or `sim-truth`.
+    #[arg(long, default_value = "lk")]
+    pub tracker: String,
+    /// Action head: `expert`.
+    #[arg(long, default_value = "expert")]
+    pub head: String,
+    /// Offset added to every grounded 3D box centre, metres `x,y,z` (sim-truth grounder).
+    #[arg(long, value_name = "X,Y,Z", value_parser = parse_xyz)]
+    pub box_offset_m: Option<[f64; 3]>,
+    /// Gaussian noise on grounded box centres, metres (sim-truth grounder).
+    #[arg(long, default_value_t = 0.0)]
+    pub box_sigma_m: f64,
+    /// Actions executed per policy query.
+    #[arg(long, default_value_t = 8)]
+    pub n_exec: usize,
+    /// Seed of the grounder's noise and the point sampler.
+    #[arg(long, default_value_t = 0)]
+    pub skill_seed: u64,
+}
+
+fn parse_xyz(s: &str) -> Result<[f64; 3], String> {
+    let v: Vec<f64> =
+        s.split(',').map(|p| p.trim().parse::<f64>()).collect::<Result<_, _>>().map_err(|e| format!("`{s}`: {e}"))?;
+    <[f64; 3]>::try_from(v).map_err(|_| format!("`{s}`: expected three numbers x,y,z"))
+}
+
+/// Starts the GAM skill (and its tracker service) on `session`, talking to the world
+/// under `keys`.
+pub async fn start_gam_skill(
+    session: &zenoh::Session,
+    keys: &gam_core::keys::KeySpace,
+    c: &SkillComponents,
+) -> Result<(gam_skills::action::SkillServer, gam_skills::gam::TrackerService)> {
+    use gam_core::world_client::WorldClient;
+    use gam_skills::grounder::{Grounder, GroundingNoise, RemoteGrounder, SimTruthGrounder};
+    use gam_skills::head::{ExpertConfig, ExpertHead};
+    use std::sync::Arc;
+
+    let world = WorldClient::new(session.clone(), keys.clone(), "front");
+    world.wait_alive(std::time::Duration::from_secs(30)).await.context("waiting for the world (robot) to be alive")?;
+    let grounder: Arc<dyn Grounder> = match c.grounder.as_str() {
+        "sim-truth" => Arc::new(SimTruthGrounder::new(
+            world.clone(),
+            GroundingNoise {
+                box_offset_m: c.box_offset_m.unwrap_or([0.0; 3]),
+                box_sigma_m: c.box_sigma_m,
+                depth_sigma_m: 0.0,
+                seed: c.skill_seed,
+            },
+        )),
+        other => match other.strip_prefix("remote=") {
+            Some(key) => Arc::new(RemoteGrounder::new(session.clone(), key, std::time::Duration::from_secs(10))),
+            None => anyhow::bail!("unknown grounder `{other}` (known: sim-truth, remote=<key>)"),
+        },
+    };
+    let tracker = gam_skills::gam::TrackerSlot::new(gam_skills::tracker::by_name(&c.tracker)?);
+    let robot = RobotModel::panda()?;
+    let head: gam_skills::gam::HeadFactory = match c.head.as_str() {
+        "expert" => {
+            let robot = robot.clone();
+            Box::new(move || Box::new(ExpertHead::new(robot.clone(), ExpertConfig::default())))
+        }
+        other => anyhow::bail!("unknown head `{other}` (known: expert)"),
+    };
+    let mut config = gam_skills::gam::GamConfig { n_exec: c.n_exec, ..Default::default() };
+    config.observation.seed = c.skill_seed;
+    let service = gam_skills::gam::TrackerService::start(session, keys, world.clone(), tracker.clone())
+        .await
+        .map_err(|e| anyhow::anyhow!("tracker service: {e}"))?;
+    let skill = gam_skills::gam::GamSkill::new(world, grounder, tracker, head, robot, config).await?;
+    let server = gam_skills::action::SkillServer::start(session, keys, "gam", Arc::new(skill)).await?;
+    Ok((server, service))
+}
+
+#[derive(Debug, clap::Args)]
+pub struct SkillArgs {
+    #[command(flatten)]
+    pub bus: BusArgs,
+    #[command(flatten)]
+    pub components: SkillComponents,
+}
+
+pub fn skill(args: SkillArgs) -> Result<()> {
+    let keys = args.bus.keys()?;
+    let mut bus_config = args.bus.config("tcp/127.0.0.1:7448");
+    if bus_config.connect.is_empty() && bus_config.config_file.is_none() {
+        bus_config.connect = vec![format!("tcp/127.0.0.1:{}", bus::DEFAULT_PORT)];
+    }
+    super::runtime()?.block_on(async move {
+        let session = bus::open(&bus_config).await.context("opening the zenoh session")?;
+        let (server, service) = start_gam_skill(&session, &keys, &args.components).await?;
+        tracing::info!(listen = ?bus_config.listen, connect = ?bus_config.connect, "gam skill ready; Ctrl-C stops it");
+        tokio::signal::ctrl_c().await.context("waiting for Ctrl-C")?;
+        drop(server);
+        drop(service);
+        session.close().await.map_err(|e| anyhow::anyhow!("closing the session: {e}"))?;
+        Ok(())
+    })
+}

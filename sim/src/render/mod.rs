@@ -305,10 +305,10 @@ impl Renderer {
         out: &mut RenderOutput,
     ) {
         let r: Matrix3<f64> = t_base_camera.rotation.to_rotation_matrix().into_inner();
-        let eye = t_base_camera.translation.vector;
-        let (c0, c1, c2) = (r.column(0).into_owned(), r.column(1).into_owned(), r.column(2).into_owned());
+        let e = t_base_camera.translation.vector;
+        let eye = [e.x, e.y, e.z];
         // Base-frame ray with camera-z 1 through pixel (x, y): row start + x * dx.
-        let dx: Vector3<f64> = c0 / cam.fx;
+        let dx = [r[(0, 0)] / cam.fx, r[(1, 0)] / cam.fx, r[(2, 0)] / cam.fx];
         let lr = [light.rgb[0] as f32, light.rgb[1] as f32, light.rgb[2] as f32];
         let floor_s = light.floor_factor;
         let bg_base = light.color(bg_tex.base(), floor_s);
@@ -326,60 +326,53 @@ impl Renderer {
             .zip(self.raster.inv_z.chunks_exact(w).zip(self.raster.tri.chunks_exact(w)));
         for (y, (((rgb_row, depth_row), inst_row), (iz_row, tri_row))) in rows.enumerate() {
             let yf = y as f32;
-            let row_ray: Vector3<f64> = c0 * (-cam.cx / cam.fx) + c1 * ((y as f64 - cam.cy) / cam.fy) + c2;
+            let (u0, v) = (-cam.cx / cam.fx, (y as f64 - cam.cy) / cam.fy);
+            let row_ray: [f64; 3] = std::array::from_fn(|i| r[(i, 0)] * u0 + r[(i, 1)] * v + r[(i, 2)]);
             let pixels = rgb_row.chunks_exact_mut(3).zip(depth_row.iter_mut()).zip(inst_row.iter_mut());
             for (x, (((px, d), inst), (&iz, &tri))) in pixels.zip(iz_row.iter().zip(tri_row)).enumerate() {
-                let c: [u8; 3] = if iz > 0.0 {
+                let (albedo, k, s) = if iz > 0.0 {
                     let z = 1.0 / iz;
-                    *d = z;
                     let Some(rec) = records.get(tri as usize) else {
                         *d = f32::NAN;
                         *inst = 0;
                         px.copy_from_slice(&bg_base);
                         continue;
                     };
+                    *d = z;
                     *inst = rec.instance;
                     let xf = x as f32;
                     let l = rec.light;
-                    let s = (z * (l[0] * xf + l[1] * yf + l[2]) + l[3]).max(0.0);
-                    if rec.textured {
-                        let albedo = if table_plain {
-                            table_base
-                        } else {
-                            let ray = row_ray + dx * x as f64;
-                            let p = eye + ray * f64::from(z);
-                            table_tex.eval(p.x, p.y)
-                        };
-                        [
-                            to_u8(albedo[0] * rec.k[0] * s),
-                            to_u8(albedo[1] * rec.k[1] * s),
-                            to_u8(albedo[2] * rec.k[2] * s),
-                        ]
+                    let s = z * (l[0] * xf + l[1] * yf + l[2]) + l[3];
+                    let albedo = if !rec.textured {
+                        [1.0; 3]
+                    } else if table_plain {
+                        table_base
                     } else {
-                        [to_u8(rec.k[0] * s), to_u8(rec.k[1] * s), to_u8(rec.k[2] * s)]
-                    }
+                        let (xd, zd) = (x as f64, f64::from(z));
+                        let px_ = eye[0] + zd * (row_ray[0] + xd * dx[0]);
+                        let py_ = eye[1] + zd * (row_ray[1] + xd * dx[1]);
+                        table_tex.eval(px_, py_)
+                    };
+                    (albedo, rec.k, s)
                 } else {
                     *d = f32::NAN;
                     *inst = 0;
                     if bg_plain {
-                        bg_base
-                    } else {
-                        let ray = row_ray + dx * x as f64;
-                        let t = (FLOOR_Z_M - eye.z) / ray.z;
-                        if t > 0.0 && t.is_finite() {
-                            let p = eye + ray * t;
-                            let albedo = bg_tex.eval(p.x, p.y);
-                            [
-                                to_u8(albedo[0] * lr[0] * floor_s),
-                                to_u8(albedo[1] * lr[1] * floor_s),
-                                to_u8(albedo[2] * lr[2] * floor_s),
-                            ]
-                        } else {
-                            bg_base
-                        }
+                        px.copy_from_slice(&bg_base);
+                        continue;
                     }
+                    let xd = x as f64;
+                    let ray = [row_ray[0] + xd * dx[0], row_ray[1] + xd * dx[1], row_ray[2] + xd * dx[2]];
+                    let t = (FLOOR_Z_M - eye[2]) / ray[2];
+                    if !(t > 0.0 && t.is_finite()) {
+                        px.copy_from_slice(&bg_base);
+                        continue;
+                    }
+                    (bg_tex.eval(eye[0] + t * ray[0], eye[1] + t * ray[1]), lr, floor_s)
                 };
-                px.copy_from_slice(&c);
+                px[0] = to_u8(albedo[0] * k[0] * s);
+                px[1] = to_u8(albedo[1] * k[1] * s);
+                px[2] = to_u8(albedo[2] * k[2] * s);
             }
         }
     }
@@ -599,15 +592,6 @@ mod tests {
                     worst = worst.max(m);
                 }
             }
-            let mut out0 = 0.0f64;
-            for (_, p) in pts.iter().filter(|(id, _)| *id == o.instance_id) {
-                let mut m = 0.0;
-                while !inside(o, p, m) && m < 1.0 {
-                    m += 0.0001;
-                }
-                out0 = out0.max(m);
-            }
-            eprintln!("object {} max outside {out0:.4}", o.instance_id);
             assert!(worst == 0.0, "object {} ({:?}): a pixel lies {worst} m outside", o.instance_id, o.geometry);
             assert!(n > 150, "object {} ({:?}) has only {n} pixels", o.instance_id, o.geometry);
         }
@@ -889,40 +873,6 @@ mod tests {
             solid(17, [120, 200, 60], cup, pose([0.35, 0.28, 0.0], [0.0; 3])),
         ]);
         s
-    }
-
-    #[test]
-    #[ignore]
-    fn zz_dump() {
-        let mut r = Renderer::new();
-        let cam = camera();
-        let (_, mut solids) = scene();
-        solids.extend(speed_scene().into_iter().skip(15).map(|mut s| {
-            s.T_base_solid.translation.vector.x += 0.25;
-            s
-        }));
-        let ap = Appearance {
-            table: Surface::Checker { rgb_a: [200, 196, 188], rgb_b: [150, 140, 130], cell_m: 0.1 },
-            background: Surface::Noise { rgb_a: [60, 70, 80], rgb_b: [140, 120, 100], scale_m: 0.3, seed: 1 },
-            ..Appearance::default()
-        };
-        for (name, c) in [
-            ("front", cam.clone()),
-            (
-                "side",
-                CameraModel::look_at(
-                    "s",
-                    Intrinsics::from_hfov(640, 480, 50f64.to_radians()),
-                    Point3::new(0.5, 0.9, 0.4),
-                    Point3::new(0.5, 0.0, 0.05),
-                ),
-            ),
-        ] {
-            let o = r.render(&c, &table(), &solids, &ap);
-            let mut f = format!("P6 {} {} 255\n", o.rgb.width_px, o.rgb.height_px).into_bytes();
-            f.extend_from_slice(&o.rgb.data);
-            std::fs::write(format!("/tmp/render_{name}.ppm"), f).unwrap();
-        }
     }
 
     #[test]

@@ -8,10 +8,13 @@ use gam_core::wire::Surface;
 /// Lattice cells per side of a noise table; the noise repeats after this many cells.
 const LATTICE: usize = 256;
 
+/// One seed's lattice values, row-major.
+type Lattice = [f32; LATTICE * LATTICE];
+
 /// Precomputed noise lattices, one per seed, reused between frames.
 #[derive(Debug, Clone, Default)]
 pub(crate) struct NoiseTables {
-    tables: HashMap<u64, Vec<f32>>,
+    tables: HashMap<u64, Box<Lattice>>,
 }
 
 impl NoiseTables {
@@ -22,19 +25,17 @@ impl NoiseTables {
                 self.tables.clear();
             }
             self.tables.entry(seed).or_insert_with(|| {
-                let mut t = Vec::with_capacity(LATTICE * LATTICE);
-                for j in 0..LATTICE as u64 {
-                    for i in 0..LATTICE as u64 {
-                        t.push(lattice_hash(i, j, seed));
-                    }
+                let mut t = Box::new([0.0; LATTICE * LATTICE]);
+                for (k, v) in t.iter_mut().enumerate() {
+                    *v = lattice_hash((k % LATTICE) as u64, (k / LATTICE) as u64, seed);
                 }
                 t
             });
         }
     }
 
-    fn get(&self, seed: u64) -> Option<&[f32]> {
-        self.tables.get(&seed).map(Vec::as_slice)
+    fn get(&self, seed: u64) -> Option<&Lattice> {
+        self.tables.get(&seed).map(|t| &**t)
     }
 }
 
@@ -44,7 +45,7 @@ pub(crate) enum Texture<'a> {
     Plain([f32; 3]),
     Checker { a: [f32; 3], b: [f32; 3], inv_cell: f64 },
     Stripes { a: [f32; 3], b: [f32; 3], dir: [f64; 2] },
-    Noise { a: [f32; 3], b: [f32; 3], inv_scale: f64, lattice: &'a [f32] },
+    Noise { a: [f32; 3], b: [f32; 3], inv_scale: f64, lattice: &'a Lattice },
 }
 
 fn rgbf(c: [u8; 3]) -> [f32; 3] {
@@ -147,17 +148,20 @@ fn lattice_hash(i: u64, j: u64, seed: u64) -> f32 {
 
 /// Smooth value noise in [0, 1]: periodic lattice values blended with a smoothstep.
 #[inline]
-fn value_noise(lattice: &[f32], u: f64, v: f64) -> f32 {
+fn value_noise(lattice: &Lattice, u: f64, v: f64) -> f32 {
     let (fu, fv) = (floor_i(u), floor_i(v));
     let (tu, tv) = ((u - fu as f64) as f32, (v - fv as f64) as f32);
     let su = tu * tu * (3.0 - 2.0 * tu);
     let sv = tv * tv * (3.0 - 2.0 * tv);
-    let m = LATTICE - 1;
-    let (i0, j0) = (fu as usize & m, fv as usize & m);
-    let (i1, j1) = ((i0 + 1) & m, (j0 + 1) & m);
-    let at = |i: usize, j: usize| lattice.get(j * LATTICE + i).copied().unwrap_or(0.0);
-    let top = at(i0, j0) + (at(i1, j0) - at(i0, j0)) * su;
-    let bottom = at(i0, j1) + (at(i1, j1) - at(i0, j1)) * su;
+    // LATTICE is a power of two: masking wraps (also for negative cells) and keeps every
+    // index provably inside the table.
+    let m = LATTICE as i64 - 1;
+    let (i0, j0) = ((fu & m) as usize, (fv & m) as usize);
+    let (i1, j1) = ((fu.wrapping_add(1) & m) as usize, (fv.wrapping_add(1) & m) as usize);
+    let at = |i: usize, j: usize| lattice[(j * LATTICE + i) % (LATTICE * LATTICE)];
+    let (v00, v10, v01, v11) = (at(i0, j0), at(i1, j0), at(i0, j1), at(i1, j1));
+    let top = v00 + (v10 - v00) * su;
+    let bottom = v01 + (v11 - v01) * su;
     top + (bottom - top) * sv
 }
 

@@ -195,7 +195,8 @@ impl SilhouetteRaster {
         pts.dedup();
         let hull = &mut self.hull;
         hull.clear();
-        let cross = |o: [f64; 2], a: [f64; 2], b: [f64; 2]| (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0]);
+        let cross =
+            |o: [f64; 2], a: [f64; 2], b: [f64; 2]| (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0]);
         for &p in pts.iter() {
             while hull.len() >= 2 && cross(hull[hull.len() - 2], hull[hull.len() - 1], p) <= 0.0 {
                 hull.pop();
@@ -383,7 +384,7 @@ mod tests {
         let mut r = SilhouetteRaster::default();
         r.reset(640, 480);
         r.draw(&intrinsics(), &Isometry3::identity(), &[shape(Shape::Sphere { radius_m: 0.2 }, 0.0, 0.0, 2.0, id)]);
-        assert!(r.mask().iter().any(|v| *v == 1));
+        assert!(r.mask().contains(&1));
         r.reset(640, 480);
         assert!(r.mask().iter().all(|v| *v == 0));
         let mut cover = Vec::new();

@@ -1,3 +1,6 @@
+//! Tests of the observation builder (the silhouette's own are in `silhouette.rs`).
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 use super::*;
 use gam_core::camera::Intrinsics;
 use gam_core::nalgebra::{Point3, UnitQuaternion, Vector3};
@@ -136,7 +139,7 @@ fn box_cover_on_the_40x30_grid() {
     assert!((box_cover_cells(&halves, W, H, 16)[0] - 0.2).abs() < 1e-12);
     // Boxes past the image edge count only inside the cell.
     let out = box_cover_cells(&[Box2::new(-100.0, -100.0, 9.5, 14.5)], W, H, 16);
-    assert!((out[0] - 0.25).abs() < 1e-12);
+    assert!((out[0] - 0.125).abs() < 1e-12, "10 of 40 columns, 15 of 30 rows: {}", out[0]);
 
     // Through the builder: those two cells are far from the robot, so only the box decides.
     let camera = default_camera();
@@ -155,9 +158,43 @@ fn box_cover_on_the_40x30_grid() {
 
 // ---- 2. the silhouette ----
 
-fn cell_of(px: PixelPoint) -> usize {
-    let (col, row) = px.pixel(W, H).unwrap();
-    (row as usize / 30) * 16 + col as usize / 40
+/// A camera farther back and to the side that sees the whole Panda at the ready pose.
+fn wide_camera() -> CameraModel {
+    CameraModel::look_at(
+        "wide",
+        Intrinsics::from_hfov(W, H, 60f64.to_radians()),
+        Point3::new(1.6, 0.8, 1.0),
+        Point3::new(0.2, 0.0, 0.3),
+    )
+}
+
+/// A pre-grasp pose: the TCP 0.2 m above the table in front of the robot, pointing down.
+fn pregrasp_q(robot: &mut RobotModel) -> [f64; ARM_DOF] {
+    let down = UnitQuaternion::from_euler_angles(std::f64::consts::PI, 0.0, 0.0);
+    let target = gam_core::nalgebra::Isometry3::from_parts(gam_core::nalgebra::Translation3::new(0.5, 0.0, 0.2), down);
+    robot.ik_tcp(&target, &PANDA_READY_Q).unwrap()
+}
+
+/// Coverage of the cells that hold the projections of the hand box centre, the flange and
+/// the TCP (`None` where the point is off the image).
+fn hand_cells(camera: &CameraModel, cover: &[f32], q: &[f64; ARM_DOF], gripper: f64) -> [Option<f32>; 3] {
+    let mut robot = RobotModel::panda().unwrap();
+    let shapes = robot.posed_shapes(q, gripper);
+    let hand = shapes.iter().find(|s| s.link == "panda_hand").unwrap().T_base_shape.translation.vector;
+    let flange = robot.flange_pose(q).translation.vector;
+    let tcp = robot.tcp_pose(q).translation.vector;
+    [hand, flange, tcp].map(|p| {
+        let (px, _) = camera.project_base(&Point3::from(p))?;
+        let (col, row) = px.pixel(W, H)?;
+        Some(cover[(row as usize / 30) * 16 + col as usize / 40])
+    })
+}
+
+fn print_grid(name: &str, cover: &[f32]) {
+    eprintln!("{name}:");
+    for r in 0..16 {
+        eprintln!("{}", (0..16).map(|c| format!("{:4.2}", cover[r * 16 + c])).collect::<Vec<_>>().join(" "));
+    }
 }
 
 #[test]
@@ -165,76 +202,97 @@ fn silhouette_of_the_panda_at_ready() {
     let camera = default_camera();
     let mut b = builder(ObservationConfig::default());
     let cover = b.silhouette_cover(&camera, &PANDA_READY_Q, 0.08);
+    print_grid("default camera, ready", &cover);
     assert_eq!(cover.len(), 256);
-
-    let mut robot = RobotModel::panda().unwrap();
-    let shapes = robot.posed_shapes(&PANDA_READY_Q, 0.08);
-    let hand = shapes.iter().find(|s| s.link == "panda_hand").unwrap().T_base_shape.translation.vector;
-    let (hand_px, _) = camera.project_base(&Point3::from(hand)).unwrap();
-    assert!(cover[cell_of(hand_px)] > 0.5, "hand cell {}", cover[cell_of(hand_px)]);
-    let flange = robot.flange_pose(&PANDA_READY_Q).translation.vector;
-    let (flange_px, _) = camera.project_base(&Point3::from(flange)).unwrap();
-    assert!(cover[cell_of(flange_px)] > 0.5, "flange cell {}", cover[cell_of(flange_px)]);
-    let tcp = robot.tcp_pose(&PANDA_READY_Q).translation.vector;
-    let (tcp_px, _) = camera.project_base(&Point3::from(tcp)).unwrap();
-    assert!(cover[cell_of(tcp_px)] > 0.1, "tcp cell {}", cover[cell_of(tcp_px)]);
-
+    assert!(cover.iter().all(|v| (0.0..=1.0).contains(v)));
+    // The default camera looks down at the table: at the ready pose the hand, flange and
+    // TCP are above the top edge of the image; the base column is what it sees.
+    assert_eq!(hand_cells(&camera, &cover, &PANDA_READY_Q, 0.08), [None, None, None]);
+    let (base_px, _) = camera.project_base(&Point3::new(0.0, 0.0, 0.15)).unwrap();
+    let (col, row) = base_px.pixel(W, H).unwrap();
+    assert!(cover[(row as usize / 30) * 16 + col as usize / 40] > 0.5);
     for corner in [0, 15, 240, 255] {
         assert_eq!(cover[corner], 0.0, "corner cell {corner}");
     }
-    // The lower quarter of the image is table in front of the robot.
-    assert!(cover[12 * 16..].iter().all(|v| *v == 0.0));
-    let area: f32 = cover.iter().sum::<f32>() / 256.0;
-    assert!((0.02..0.3).contains(&area), "silhouette covers {area} of the image");
-    assert!(cover.iter().all(|v| (0.0..=1.0).contains(v)));
-    // Cells kept by the silhouette alone.
-    let kept = cover.iter().filter(|v| f64::from(**v) > 0.10).count();
-    assert!((8..120).contains(&kept), "{kept} cells");
+    // The lower half of the image is table in front of the robot.
+    assert!(cover[8 * 16..].iter().all(|v| *v == 0.0));
+    let area = cover.iter().sum::<f32>() / 256.0;
+    assert!((0.01..0.1).contains(&area), "silhouette covers {area} of the image");
 
-    // A second call gives the same answer (the cached mask is cleared), and a different
-    // pose a different one.
+    // Seen whole from farther back: the hand and flange cells are mostly robot.
+    let wide = wide_camera();
+    let cover_wide = b.silhouette_cover(&wide, &PANDA_READY_Q, 0.08);
+    print_grid("wide camera, ready", &cover_wide);
+    let [hand, flange, tcp] = hand_cells(&wide, &cover_wide, &PANDA_READY_Q, 0.08);
+    eprintln!("wide: hand {hand:?} flange {flange:?} tcp {tcp:?}");
+    assert!(hand.unwrap() > 0.5 && flange.unwrap() > 0.5, "hand {hand:?}, flange {flange:?}");
+    for corner in [0, 15, 240, 255] {
+        assert_eq!(cover_wide[corner], 0.0, "corner cell {corner}");
+    }
+    let area = cover_wide.iter().sum::<f32>() / 256.0;
+    assert!((0.03..0.3).contains(&area), "silhouette covers {area} of the image");
+
+    // Reaching down to the table, the hand enters the default view.
+    let mut robot = RobotModel::panda().unwrap();
+    let q = pregrasp_q(&mut robot);
+    let cover_pre = b.silhouette_cover(&camera, &q, 0.04);
+    print_grid("default camera, pre-grasp", &cover_pre);
+    let [hand, flange, tcp] = hand_cells(&camera, &cover_pre, &q, 0.04);
+    eprintln!("pre-grasp: hand {hand:?} flange {flange:?} tcp {tcp:?}");
+    assert!(hand.unwrap() > 0.5, "hand {hand:?}");
+    assert!(tcp.unwrap() > 0.1, "tcp {tcp:?}");
+    for corner in [0, 15, 240, 255] {
+        assert_eq!(cover_pre[corner], 0.0, "corner cell {corner}");
+    }
+
+    // A second call gives the same answer (the cached mask is cleared between calls).
     assert_eq!(b.silhouette_cover(&camera, &PANDA_READY_Q, 0.08), cover);
-    let mut q = PANDA_READY_Q;
-    q[0] = 0.8;
-    assert_ne!(b.silhouette_cover(&camera, &q, 0.08), cover);
-    assert_eq!(b.silhouette_cover(&camera, &PANDA_READY_Q, 0.08), cover);
+    assert_eq!(b.silhouette_cover(&wide, &PANDA_READY_Q, 0.08), cover_wide);
 }
 
 #[test]
 fn silhouette_matches_rendered_robot_mask() {
-    let mut world = gam_sim::world::World::new(gam_sim::world::WorldConfig::panda().unwrap());
-    let frame = world.frame();
-    let state = world.state();
-    let camera = world.camera().clone();
-    let instance = frame.instance.unwrap();
-    let (w, h) = (instance.width_px as usize, instance.height_px as usize);
-    let mut rendered = vec![0.0f64; 256];
-    for row in 0..h {
-        for col in 0..w {
-            if instance.get(col as u32, row as u32) == gam_sim::world::ROBOT_INSTANCE_ID {
-                rendered[(row * 16 / h) * 16 + col * 16 / w] += 1.0;
+    for camera in [default_camera(), wide_camera()] {
+        let mut config = gam_sim::world::WorldConfig::panda().unwrap();
+        config.camera = camera.clone();
+        let mut world = gam_sim::world::World::new(config);
+        let frame = world.frame();
+        let state = world.state();
+        let instance = frame.instance.unwrap();
+        let (w, h) = (instance.width_px as usize, instance.height_px as usize);
+        assert_eq!((w, h), (W as usize, H as usize));
+        let mut rendered = vec![0.0f64; 256];
+        for row in 0..h {
+            for col in 0..w {
+                if instance.get(col as u32, row as u32) == gam_sim::world::ROBOT_INSTANCE_ID {
+                    rendered[(row / 30) * 16 + col / 40] += 1.0 / 1200.0;
+                }
             }
         }
+        let mut b = builder(ObservationConfig::default());
+        let cover = b.silhouette_cover(&camera, &state.q_rad, state.gripper_width_m);
+        let diffs: Vec<f64> = rendered.iter().zip(&cover).map(|(r, c)| (r - f64::from(*c)).abs()).collect();
+        let mean = diffs.iter().sum::<f64>() / 256.0;
+        let touched: Vec<f64> = diffs
+            .iter()
+            .zip(cover.iter().zip(&rendered))
+            .filter(|(_, (c, r))| **c > 0.0 || **r > 0.0)
+            .map(|(d, _)| *d)
+            .collect();
+        let mean_touched = touched.iter().sum::<f64>() / touched.len().max(1) as f64;
+        let max = diffs.iter().copied().fold(0.0, f64::max);
+        eprintln!(
+            "camera {}: silhouette vs rendered robot mask: mean |diff| {mean:.4} over 256 cells, {mean_touched:.4} over {} \
+             touched cells, max {max:.4}",
+            camera.name,
+            touched.len()
+        );
+        assert!(mean < 0.02, "mean abs difference {mean}");
+        assert!(mean_touched < 0.1, "mean abs difference over touched cells {mean_touched}");
+        // The same keep decisions nearly everywhere.
+        let disagree = rendered.iter().zip(&cover).filter(|(r, c)| (**r > 0.10) != (f64::from(**c) > 0.10)).count();
+        assert!(disagree <= 3, "{disagree} cells decided differently");
     }
-    let cell_px = (w * h / 256) as f64;
-    let mut b = builder(ObservationConfig::default());
-    let cover = b.silhouette_cover(&camera, &state.q_rad, state.gripper_width_m);
-    let diffs: Vec<f64> = rendered.iter().zip(&cover).map(|(r, c)| (r / cell_px - f64::from(*c)).abs()).collect();
-    let mean = diffs.iter().sum::<f64>() / 256.0;
-    let touched: Vec<f64> =
-        diffs.iter().zip(&cover).zip(&rendered).filter(|((_, c), r)| **c > 0.0 || **r > 0.0).map(|((d, _), _)| *d).collect();
-    let mean_touched = touched.iter().sum::<f64>() / touched.len().max(1) as f64;
-    let max = diffs.iter().cloned().fold(0.0, f64::max);
-    eprintln!("silhouette vs rendered: mean {mean:.4}, over {} touched cells {mean_touched:.4}, max {max:.4}", touched.len());
-    assert!(mean < 0.02, "mean abs difference {mean}");
-    assert!(mean_touched < 0.1, "mean abs difference over touched cells {mean_touched}");
-    // Same keep decisions nearly everywhere.
-    let disagree = rendered
-        .iter()
-        .zip(&cover)
-        .filter(|(r, c)| (*r / cell_px > 0.10) != (f64::from(**c) > 0.10))
-        .count();
-    assert!(disagree <= 3, "{disagree} cells decided differently");
 }
 
 // ---- 3. the crop ----
@@ -316,21 +374,23 @@ fn detection_tokens_sample_the_crop() {
     let n_cube = crop_points_in_box(&camera, &depth, &cube().inflated(0.01), &mut crop);
     let cube_pts = sorted(crop.clone());
     let n_bowl = crop_points_in_box(&camera, &depth, &bowl().inflated(0.01), &mut crop);
-    assert!(n_cube < 512 && n_bowl > 512, "cube {n_cube}, bowl {n_bowl}");
+    let p = 4096;
+    assert!(n_cube < p && n_bowl > p, "cube {n_cube}, bowl {n_bowl}");
     let bowl_pts = sorted(crop.clone());
 
-    let obs = builder(ObservationConfig::default()).build(&input(&camera, &depth, &features, &objects)).unwrap();
+    let cfg = ObservationConfig { points_per_object: p, ..ObservationConfig::default() };
+    let obs = builder(cfg).build(&input(&camera, &depth, &features, &objects)).unwrap();
     let (o, d) = (&obs.objects[0], &obs.objects[1]);
     assert!(o.present && d.present);
     assert_eq!((o.points_in_box, d.points_in_box), (n_cube, n_bowl));
-    assert_eq!((o.points_base.len(), d.points_base.len()), (512, 512));
+    assert_eq!((o.points_base.len(), d.points_base.len()), (p, p));
     // With replacement (fewer points than P): every sample is a crop point.
     assert!(o.points_base.iter().all(|p| cube_pts.binary_search_by(|q| cmp3(q, p)).is_ok()));
     // Without replacement: distinct crop points.
     assert!(d.points_base.iter().all(|p| bowl_pts.binary_search_by(|q| cmp3(q, p)).is_ok()));
     let mut uniq = sorted(d.points_base.clone());
     uniq.dedup();
-    assert_eq!(uniq.len(), 512);
+    assert_eq!(uniq.len(), p);
     // An object whose box holds no point gets no points, but stays present.
     let empty = [Some(grounded(&camera, "object", yawed_box([0.5, 0.3, 0.5], [0.05; 3], 0.0)))];
     let obs = builder(ObservationConfig::default()).build(&input(&camera, &depth, &features, &empty)).unwrap();
@@ -518,8 +578,12 @@ fn errors_name_what_is_wrong() {
         Err(ObservationError::InvalidIntrinsics { .. })
     ));
     assert!(matches!(
-        builder(ObservationConfig { grid: 0, ..ObservationConfig::default() })
-            .build(&input(&camera, &depth, &features, &[])),
+        builder(ObservationConfig { grid: 0, ..ObservationConfig::default() }).build(&input(
+            &camera,
+            &depth,
+            &features,
+            &[]
+        )),
         Err(ObservationError::InvalidConfig(_))
     ));
 }
@@ -602,7 +666,12 @@ fn state_history_layout() {
 #[ignore = "timing; run in release with --ignored --nocapture"]
 fn observation_timing() {
     let camera = default_camera();
-    let boxes = [cube(), bowl(), yawed_box([0.35, 0.25, 0.05], [0.1, 0.1, 0.1], 0.7), yawed_box([0.7, 0.1, 0.02], [0.2, 0.12, 0.04], -0.3)];
+    let boxes = [
+        cube(),
+        bowl(),
+        yawed_box([0.35, 0.25, 0.05], [0.1, 0.1, 0.1], 0.7),
+        yawed_box([0.7, 0.1, 0.02], [0.2, 0.12, 0.04], -0.3),
+    ];
     let depth = ray_cast(&camera, &boxes);
     // Features at 1/8 resolution with 64 channels.
     let (fw, fh, ch) = (80, 60, 64);

@@ -15,7 +15,8 @@
 //!   previous frame (forward) or in the new frame (backward), or the solve diverges;
 //! - it leaves the image;
 //! - the mean absolute gray difference of its window after alignment exceeds
-//!   [`LkConfig::max_photometric_error`];
+//!   [`LkConfig::max_photometric_error`], or the window's normalised cross-correlation
+//!   after alignment is below [`LkConfig::min_ncc`];
 //! - tracking it back from the new frame misses its previous position by more than
 //!   [`LkConfig::max_fb_error_px`].
 //!
@@ -45,6 +46,10 @@ pub struct LkConfig {
     /// Smallest accepted eigenvalue of the window's gradient matrix divided by the
     /// window's pixel count, (gray levels / pixel)^2; flatter windows are lost.
     pub min_eigen: f32,
+    /// Smallest accepted normalised cross-correlation (-1..1) of the window between the
+    /// previous and the new frame after alignment; it catches a window that slid onto
+    /// something else (such as an occluder's corner) whose gray levels happen to be close.
+    pub min_ncc: f32,
     /// Largest accepted forward-backward round-trip error, pixels.
     pub max_fb_error_px: f32,
     /// Largest accepted mean absolute gray difference (0..255) of the window between
@@ -60,6 +65,7 @@ impl Default for LkConfig {
             max_iterations: 20,
             epsilon_px: 0.01,
             min_eigen: 1.0,
+            min_ncc: 0.85,
             max_fb_error_px: 1.0,
             max_photometric_error: 20.0,
         }
@@ -184,6 +190,8 @@ enum Loss {
     Diverged,
     /// The window differs too much after alignment.
     Photometric,
+    /// The window's normalised cross-correlation after alignment is too low.
+    Correlation { ncc: f32 },
     /// The backward track misses the start.
     ForwardBackward { error_px: f32 },
 }
@@ -211,6 +219,10 @@ fn follow(cfg: &LkConfig, from: &Pyramid, to: &Pyramid, p: [f32; 2], s: &mut Scr
     if error > cfg.max_photometric_error || !error.is_finite() {
         return Err(Lost { stage: "forward", reason: Loss::Photometric, error: error.is_finite().then_some(error) });
     }
+    let ncc = ncc(&s.i, &s.j);
+    if ncc.is_nan() || ncc < cfg.min_ncc {
+        return Err(Lost { stage: "forward", reason: Loss::Correlation { ncc }, error: Some(error) });
+    }
     let back =
         track(cfg, to, from, q, q, s).map_err(|reason| Lost { stage: "backward", reason, error: Some(error) })?;
     let error_px = ((back[0] - p[0]).powi(2) + (back[1] - p[1]).powi(2)).sqrt();
@@ -218,6 +230,26 @@ fn follow(cfg: &LkConfig, from: &Pyramid, to: &Pyramid, p: [f32; 2], s: &mut Scr
         return Err(Lost { stage: "backward", reason: Loss::ForwardBackward { error_px }, error: Some(error) });
     }
     Ok((q, error))
+}
+
+/// Normalised cross-correlation of two windows of the same size, -1..1; 0 when either
+/// is flat.
+fn ncc(a: &[f32], b: &[f32]) -> f32 {
+    let n = a.len().min(b.len()).max(1) as f32;
+    let (ma, mb) = (a.iter().sum::<f32>() / n, b.iter().sum::<f32>() / n);
+    let (mut sab, mut saa, mut sbb) = (0.0f32, 0.0f32, 0.0f32);
+    for (x, y) in a.iter().zip(b) {
+        let (x, y) = (x - ma, y - mb);
+        sab += x * y;
+        saa += x * x;
+        sbb += y * y;
+    }
+    let den = (saa * sbb).sqrt();
+    if den > 0.0 {
+        sab / den
+    } else {
+        0.0
+    }
 }
 
 /// Bouguet's pyramidal LK: the position in `to` of the point at `p` in `from`, starting
@@ -357,7 +389,7 @@ fn sample_patch(img: &Plane, cx: f32, cy: f32, half: usize, out: &mut Vec<f32>) 
     let side = 2 * half + 1;
     let (w, h) = (img.w as i64, img.h as i64);
     let d = &img.data;
-    if x0 >= 0 && y0 >= 0 && x0 + side as i64 + 1 <= w && y0 + side as i64 + 1 <= h {
+    if x0 >= 0 && y0 >= 0 && x0 + (side as i64) < w && y0 + (side as i64) < h {
         let (x0, y0) = (x0 as usize, y0 as usize);
         for r in 0..side {
             let top = &d[(y0 + r) * img.w + x0..(y0 + r) * img.w + x0 + side + 1];
@@ -451,10 +483,11 @@ fn to_gray(rgb: &Rgb8Image, out: &mut Plane) {
     out.w = rgb.width_px as usize;
     out.h = rgb.height_px as usize;
     out.data.clear();
-    out.data.extend(rgb.data.chunks_exact(3).map(|px| {
+    out.data.resize(rgb.data.len() / 3, 0.0);
+    for (o, px) in out.data.iter_mut().zip(rgb.data.chunks_exact(3)) {
         let g = (77 * u32::from(px[0]) + 150 * u32::from(px[1]) + 29 * u32::from(px[2]) + 128) >> 8;
-        g as f32
-    }));
+        *o = g as f32;
+    }
 }
 
 /// Halves `src` into `dst`: a separable [1 4 6 4 1]/16 Gaussian, kept at even pixels,
@@ -500,6 +533,7 @@ fn downsample(src: &Plane, dst: &mut Plane, tmp: &mut Vec<f32>) {
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used)]
 mod tests {
     use super::super::test_frames::{frame, Scene};
     use super::*;
@@ -797,36 +831,5 @@ mod tests {
             ms[0],
             ms[ms.len() - 1]
         );
-    }
-}
-#[cfg(test)]
-mod dbg_tests {
-    use super::super::test_frames::{frame, Scene};
-    use super::*;
-    #[test]
-    fn dbg_occ() {
-        let scene = Scene::new(320, 240, 7, (120.0, 100.0));
-        let cfg = LkConfig::default();
-        let o = (93.0, 81.0);
-        let occ = (o.0 + 45.0, o.1 + 38.0, o.0 + 75.0, o.1 + 62.0);
-        let f0 = frame(0, scene.render(Some(o), None));
-        let f1 = frame(1, scene.render(Some((o.0 + 1.5, o.1 + 0.5)), Some(occ)));
-        let mut a = Pyramid::default();
-        let mut b = Pyramid::default();
-        a.build(&f0.rgb, &cfg);
-        b.build(&f1.rgb, &cfg);
-        let mut s = Scratch::default();
-        let p = [(o.0 + 60.0) as f32, (o.1 + 50.0) as f32];
-        let q = track(&cfg, &a, &b, p, p, &mut s);
-        eprintln!("fwd {q:?}");
-        let q = q.unwrap();
-        let back = track(&cfg, &b, &a, q, q, &mut s);
-        eprintln!("back {back:?}");
-        let mut s2 = Scratch::default();
-        for l in 0..4 {
-            let sc = 1.0 / (1 << l) as f32;
-            let g = gradient_patch(&b.levels[l], [q[0] * sc, q[1] * sc], 10, &mut s2);
-            eprintln!("level {l} G {g:?}");
-        }
     }
 }

@@ -170,6 +170,7 @@ fn check_rgb(frame: &Frame) -> Result<(), TrackerError> {
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used)]
 mod tests {
     use super::*;
 

@@ -232,6 +232,7 @@ impl Tracker for SimTruthTracker {
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used)]
 mod tests {
     use super::super::test_frames::{frame, instance_frame};
     use super::*;

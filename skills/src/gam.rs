@@ -1,0 +1,402 @@
+//! The GAM skill: at each policy query the current tracked points are the prompts; the
+//! grounder resolves them into 2D and metric 3D boxes and a depth map; the observation
+//! builder makes GAM's object-centric observation; the action head predicts a chunk of
+//! H joint targets, of which the first `n_exec` are executed on the world (robot) in
+//! lockstep; then it queries again, until the head is done, fails, or a limit is hit.
+//!
+//! Also here: the tracker service (`<ns>/tracker/<name>/reinit`), so that the
+//! orchestrator (or anything else) can reinitialise the skill's tracker with new
+//! labelled points, as a CoTracker3 server would be reinitialised.
+
+use std::sync::{Arc, Mutex};
+use std::time::Instant;
+
+use async_trait::async_trait;
+use gam_core::codec;
+use gam_core::keys::KeySpace;
+use gam_core::robot::RobotModel;
+use gam_core::skill_wire::{
+    FailureCause, GroundedTarget, PromptPoint, SkillFeedback, SkillGoal, SkillResult, TrackerAck, TrackerReinit, ROLES,
+};
+use gam_core::wire::{ErrorCode, ErrorReply, Frame, PROTOCOL_VERSION};
+use gam_core::world_client::WorldClient;
+use gam_core::Intrinsics;
+use zenoh::Session;
+
+use crate::action::{GoalContext, Skill};
+use crate::grounder::{Grounder, Prompt};
+use crate::head::{ActionHead, HeadContext, HeadOutput};
+use crate::observation::{ObservationBuilder, ObservationConfig, ObservationInput};
+use crate::tracker::{LabelledPoint, Tracker};
+
+/// Makes a fresh action head for each goal.
+pub type HeadFactory = Box<dyn Fn() -> Box<dyn ActionHead> + Send + Sync>;
+
+/// Settings of the GAM skill.
+#[derive(Debug, Clone)]
+pub struct GamConfig {
+    /// The camera whose frames the skill works on.
+    pub camera: String,
+    /// Actions executed per policy query (of the head's H).
+    pub n_exec: usize,
+    pub observation: ObservationConfig,
+}
+
+impl Default for GamConfig {
+    fn default() -> Self {
+        Self { camera: "front".into(), n_exec: 8, observation: ObservationConfig::default() }
+    }
+}
+
+/// The tracker and what it was last initialised on.
+pub struct TrackerSlot {
+    tracker: Box<dyn Tracker>,
+    /// The frame sequence number and labels of the last reinit.
+    reinit: Option<(u64, Vec<String>)>,
+}
+
+impl std::fmt::Debug for TrackerSlot {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("TrackerSlot").field("tracker", &self.tracker.name()).field("reinit", &self.reinit).finish()
+    }
+}
+
+impl TrackerSlot {
+    pub fn new(tracker: Box<dyn Tracker>) -> Arc<Mutex<Self>> {
+        Arc::new(Mutex::new(Self { tracker, reinit: None }))
+    }
+
+    pub fn name(&self) -> String {
+        self.tracker.name().to_owned()
+    }
+
+    fn needs_instance_ids(&self) -> bool {
+        self.tracker.name() == crate::tracker::SimTruthTracker::NAME
+    }
+}
+
+/// The GAM skill.
+pub struct GamSkill {
+    world: WorldClient,
+    grounder: Arc<dyn Grounder>,
+    tracker: Arc<Mutex<TrackerSlot>>,
+    head: HeadFactory,
+    robot: RobotModel,
+    config: GamConfig,
+    intrinsics: Intrinsics,
+}
+
+impl std::fmt::Debug for GamSkill {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("GamSkill").field("grounder", &self.grounder.name()).field("config", &self.config).finish()
+    }
+}
+
+fn internal(goal: &SkillGoal, chunks: u32, started: Instant, message: impl Into<String>) -> SkillResult {
+    SkillResult::failed(&goal.goal_id, FailureCause::Internal, message, chunks, started.elapsed().as_secs_f64())
+}
+
+impl GamSkill {
+    /// Builds the skill; asks the world for one frame to learn the camera.
+    pub async fn new(
+        world: WorldClient,
+        grounder: Arc<dyn Grounder>,
+        tracker: Arc<Mutex<TrackerSlot>>,
+        head: HeadFactory,
+        robot: RobotModel,
+        config: GamConfig,
+    ) -> Result<Self, gam_core::bus::BusError> {
+        let frame = world.frame(false).await?;
+        Ok(Self { world, grounder, tracker, head, robot, config, intrinsics: frame.header.intrinsics })
+    }
+
+    fn needs_instance_ids(&self) -> bool {
+        self.grounder.needs_instance_ids() || self.tracker.lock().is_ok_and(|t| t.needs_instance_ids())
+    }
+
+    /// The goal's targets in slot order (object, destination).
+    fn slots(goal: &SkillGoal) -> Vec<&gam_core::skill_wire::SkillTarget> {
+        ROLES.iter().filter_map(|r| goal.targets.iter().find(|t| t.role == *r)).collect()
+    }
+
+    /// Reinitialises the tracker from the goal's points unless it was just reinitialised
+    /// on the goal's frame with the goal's roles (through the tracker service).
+    fn prepare_tracker(&self, goal: &SkillGoal, frame: &Frame) -> Result<(), String> {
+        let mut slot = self.tracker.lock().map_err(|_| "tracker poisoned".to_string())?;
+        let roles: Vec<String> = Self::slots(goal).iter().map(|t| t.role.clone()).collect();
+        let goal_seq = goal.targets.first().and_then(|t| t.frame.seq);
+        if let (Some((seq, labels)), Some(goal_seq)) = (&slot.reinit, goal_seq) {
+            if *seq == goal_seq && *labels == roles {
+                return Ok(());
+            }
+        }
+        let mut points = Vec::new();
+        for t in Self::slots(goal) {
+            if t.points.is_empty() {
+                if let Some(b) = &t.box_2d {
+                    let c = b.center();
+                    points.push(LabelledPoint::new(t.role.clone(), c.x_px, c.y_px));
+                }
+            }
+            for p in &t.points {
+                points.push(LabelledPoint::new(t.role.clone(), p.x_px, p.y_px));
+            }
+        }
+        slot.tracker.reinit(frame, &points).map_err(|e| e.to_string())?;
+        slot.reinit = Some((frame.header.seq, roles));
+        Ok(())
+    }
+}
+
+#[async_trait]
+impl Skill for GamSkill {
+    async fn validate(&self, goal: &SkillGoal) -> Result<(), ErrorReply> {
+        let (w, h) = (self.intrinsics.width_px, self.intrinsics.height_px);
+        for (i, t) in goal.targets.iter().enumerate() {
+            if t.frame.camera != self.config.camera {
+                return Err(ErrorReply::new(
+                    ErrorCode::BadRequest,
+                    format!("unknown frame: camera `{}` (this skill sees `{}`)", t.frame.camera, self.config.camera),
+                    Some(format!("targets[{i}].frame.camera")),
+                ));
+            }
+            for (k, p) in t.points.iter().enumerate() {
+                if !p.is_inside(w, h) {
+                    return Err(ErrorReply::new(
+                        ErrorCode::BadRequest,
+                        format!("point ({}, {}) is outside the {w}x{h} frame", p.x_px, p.y_px),
+                        Some(format!("targets[{i}].points[{k}]")),
+                    ));
+                }
+            }
+        }
+        if !goal.targets.iter().any(|t| t.role == "object") {
+            return Err(ErrorReply::new(
+                ErrorCode::BadRequest,
+                "the goal needs an `object` target",
+                Some("targets".into()),
+            ));
+        }
+        Ok(())
+    }
+
+    async fn run(&self, goal: SkillGoal, ctx: GoalContext) -> SkillResult {
+        let started = Instant::now();
+        let mut head = (self.head)();
+        let mut builder = ObservationBuilder::new(self.config.observation.clone(), self.robot.clone());
+        let with_instance = self.needs_instance_ids();
+        let slots: Vec<(String, String)> =
+            Self::slots(&goal).iter().map(|t| (t.role.clone(), t.label.clone())).collect();
+        let goal_boxes: Vec<Option<gam_core::Box2>> = Self::slots(&goal).iter().map(|t| t.box_2d).collect();
+        let mut prev = match self.world.state().await {
+            Ok(s) => s,
+            Err(e) => return internal(&goal, 0, started, format!("reading the robot state: {e}")),
+        };
+        let control_period_s = 0.1f64.max(1e-3);
+        let mut period = control_period_s;
+        for chunk in 0..goal.limits.max_chunks {
+            let elapsed = started.elapsed().as_secs_f64();
+            if ctx.is_cancelled() {
+                return SkillResult::failed(&goal.goal_id, FailureCause::Cancelled, "cancelled", chunk, elapsed);
+            }
+            if elapsed > goal.limits.max_duration_s {
+                return SkillResult::failed(
+                    &goal.goal_id,
+                    FailureCause::Timeout,
+                    format!("{elapsed:.1} s is over the {} s limit", goal.limits.max_duration_s),
+                    chunk,
+                    elapsed,
+                );
+            }
+            let frame = match self.world.frame(with_instance).await {
+                Ok(f) => f,
+                Err(e) => return internal(&goal, chunk, started, format!("reading a frame: {e}")),
+            };
+            let tracked = {
+                if chunk == 0 {
+                    if let Err(e) = self.prepare_tracker(&goal, &frame) {
+                        return internal(&goal, chunk, started, format!("tracker reinit: {e}"));
+                    }
+                }
+                let Ok(mut slot) = self.tracker.lock() else {
+                    return internal(&goal, chunk, started, "tracker poisoned");
+                };
+                let same_frame = slot.reinit.as_ref().is_some_and(|(seq, _)| *seq == frame.header.seq);
+                let r = if same_frame { Ok(slot.tracker.points()) } else { slot.tracker.update(&frame) };
+                match r {
+                    Ok(t) => t,
+                    Err(e) => return internal(&goal, chunk, started, format!("tracker update: {e}")),
+                }
+            };
+            let prompts: Vec<Prompt> = slots
+                .iter()
+                .zip(&goal_boxes)
+                .map(|((role, label), b)| Prompt {
+                    role: role.clone(),
+                    label: label.clone(),
+                    points: tracked.iter().filter(|t| &t.label == role && t.visible).map(|t| t.point).collect(),
+                    box_2d: if chunk == 0 { *b } else { None },
+                })
+                .collect();
+            let grounding = match self.grounder.ground(&frame, &prompts).await {
+                Ok(g) => g,
+                Err(e) => return internal(&goal, chunk, started, format!("grounding: {e}")),
+            };
+            let state = match self.world.state().await {
+                Ok(s) => s,
+                Err(e) => return internal(&goal, chunk, started, format!("reading the robot state: {e}")),
+            };
+            let camera = frame.camera();
+            let obs = match builder.build(&ObservationInput {
+                camera: &camera,
+                depth: &grounding.depth,
+                features: &grounding.features,
+                objects: &grounding.objects,
+                q_rad: state.q_rad,
+                gripper_width_m: state.gripper_width_m,
+                prev_q_rad: prev.q_rad,
+                prev_gripper_width_m: prev.gripper_width_m,
+            }) {
+                Ok(o) => o,
+                Err(e) => return internal(&goal, chunk, started, format!("observation: {e}")),
+            };
+            let hctx = HeadContext {
+                operation: &goal.operation,
+                q_rad: state.q_rad,
+                gripper_width_m: state.gripper_width_m,
+                control_period_s: period,
+            };
+            let (targets, phase) = match head.act(&obs, &hctx) {
+                HeadOutput::Done => {
+                    return SkillResult::succeeded(&goal.goal_id, chunk, started.elapsed().as_secs_f64());
+                }
+                HeadOutput::Failed { cause, message } => {
+                    return SkillResult::failed(&goal.goal_id, cause, message, chunk, started.elapsed().as_secs_f64());
+                }
+                HeadOutput::Chunk { targets, phase } => (targets, phase),
+            };
+            let n = self.config.n_exec.clamp(1, targets.len().max(1));
+            let reply = match self.world.execute(&targets[..n.min(targets.len())]).await {
+                Ok(r) => r,
+                Err(e) => return internal(&goal, chunk, started, format!("executing the chunk: {e}")),
+            };
+            period = reply.control_period_s;
+            let grounded = slots
+                .iter()
+                .zip(&grounding.objects)
+                .map(|((role, label), g)| GroundedTarget {
+                    role: role.clone(),
+                    label: label.clone(),
+                    box_2d: g.as_ref().map(|g| g.box_2d),
+                    box_base: g.as_ref().map(|g| g.box_base),
+                    score: g.as_ref().map_or(0.0, |g| g.score),
+                })
+                .collect();
+            let prompts_fb = tracked
+                .iter()
+                .map(|t| PromptPoint { role: t.label.clone(), point: t.point, visible: t.visible })
+                .collect();
+            ctx.send_feedback(SkillFeedback {
+                goal_id: goal.goal_id.clone(),
+                chunk_index: chunk,
+                phase,
+                grounded,
+                prompts: prompts_fb,
+                frame_seq: frame.header.seq,
+                state: reply.state.clone(),
+            });
+            prev = state;
+        }
+        SkillResult::failed(
+            &goal.goal_id,
+            FailureCause::Timeout,
+            format!("the sub-task was not done within {} chunks", goal.limits.max_chunks),
+            goal.limits.max_chunks,
+            started.elapsed().as_secs_f64(),
+        )
+    }
+}
+
+/// Serves `<ns>/tracker/<name>/reinit` for a tracker slot: the points are placed on the
+/// world's latest frame (which must be the named frame when a `seq` is given).
+#[derive(Debug)]
+pub struct TrackerService {
+    _queryable: zenoh::query::Queryable<()>,
+    _token: zenoh::liveliness::LivelinessToken,
+}
+
+impl TrackerService {
+    pub async fn start(
+        session: &Session,
+        keys: &KeySpace,
+        world: WorldClient,
+        slot: Arc<Mutex<TrackerSlot>>,
+    ) -> Result<Self, zenoh::Error> {
+        let name = slot.lock().map(|s| s.name()).unwrap_or_default();
+        let handle = tokio::runtime::Handle::current();
+        let tracker_name = name.clone();
+        let queryable = session
+            .declare_queryable(keys.tracker_reinit(&name))
+            .callback(move |query| {
+                let world = world.clone();
+                let slot = slot.clone();
+                let name = tracker_name.clone();
+                handle.spawn(async move {
+                    use zenoh::Wait;
+                    let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+                    let result = reinit(&bytes, &world, &slot, &name).await;
+                    let _ = match result {
+                        Ok(ack) => query.reply(query.key_expr().clone(), codec::encode_json(&ack)).wait(),
+                        Err(e) => query.reply_err(codec::encode_json(&e)).wait(),
+                    };
+                });
+            })
+            .await?;
+        let token = session.liveliness().declare_token(keys.alive(&format!("tracker/{name}"))).await?;
+        Ok(Self { _queryable: queryable, _token: token })
+    }
+}
+
+async fn reinit(
+    bytes: &[u8],
+    world: &WorldClient,
+    slot: &Mutex<TrackerSlot>,
+    name: &str,
+) -> Result<TrackerAck, ErrorReply> {
+    let req: TrackerReinit = codec::decode_json(bytes).map_err(|e| ErrorReply::from_codec(&e))?;
+    let with_instance = slot.lock().is_ok_and(|s| s.needs_instance_ids());
+    let frame = world
+        .frame(with_instance)
+        .await
+        .map_err(|e| ErrorReply::new(ErrorCode::Internal, format!("reading the frame: {e}"), None))?;
+    if frame.header.camera != req.frame.camera {
+        return Err(ErrorReply::new(
+            ErrorCode::BadRequest,
+            format!("unknown frame: camera `{}` (this tracker sees `{}`)", req.frame.camera, frame.header.camera),
+            Some("frame.camera".into()),
+        ));
+    }
+    if let Some(seq) = req.frame.seq {
+        if seq != frame.header.seq {
+            return Err(ErrorReply::new(
+                ErrorCode::InvalidState,
+                format!("frame {seq} is not the latest frame ({})", frame.header.seq),
+                Some("frame.seq".into()),
+            ));
+        }
+    }
+    let points: Vec<LabelledPoint> =
+        req.points.iter().map(|p| LabelledPoint::new(p.label.clone(), p.point.x_px, p.point.y_px)).collect();
+    let mut s = slot.lock().map_err(|_| ErrorReply::new(ErrorCode::Internal, "tracker poisoned", None))?;
+    s.tracker
+        .reinit(&frame, &points)
+        .map_err(|e| ErrorReply::new(ErrorCode::BadRequest, e.to_string(), Some("points".into())))?;
+    let mut labels: Vec<String> = Vec::new();
+    for r in ROLES {
+        if points.iter().any(|p| p.label == r) {
+            labels.push(r.to_owned());
+        }
+    }
+    s.reinit = Some((frame.header.seq, labels));
+    Ok(TrackerAck { v: PROTOCOL_VERSION, tracker: name.to_owned(), points: points.len(), frame_seq: frame.header.seq })
+}
