@@ -331,7 +331,7 @@ mod tests {
         let b = Box2::new(5.0, 5.0, 15.0, 15.0);
         assert_eq!(a.intersection(&b).unwrap().area_px2(), 25.0);
         assert!((a.iou(&b) - 25.0 / 175.0).abs() < 1e-12);
-        assert!(Box2::new(1.0, 0.0, 0.0, 1.0).is_valid() == false);
+        assert!(!Box2::new(1.0, 0.0, 0.0, 1.0).is_valid());
         assert_eq!(PixelPoint::new(639.4, 0.0).pixel(640, 480), Some((639, 0)));
         assert_eq!(PixelPoint::new(639.6, 0.0).pixel(640, 480), None);
     }

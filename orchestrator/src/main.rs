@@ -40,6 +40,8 @@ enum Serve {
 enum Bench {
     /// Render 640x480 RGB + depth + instance frames of the benchmark scene.
     Render(commands::bench::RenderArgs),
+    /// Skill goal -> first feedback round trip over loopback (protocol only).
+    SkillRtt(commands::bench::SkillRttArgs),
 }
 
 fn main() -> Result<()> {
@@ -55,6 +57,7 @@ fn main() -> Result<()> {
         Command::Serve { what: Serve::World(args) } => commands::serve::world(args),
         Command::Serve { what: Serve::Skill(args) } => commands::serve::skill(args),
         Command::Bench { what: Bench::Render(args) } => commands::bench::render(args),
+        Command::Bench { what: Bench::SkillRtt(args) } => commands::bench::skill_rtt(args),
         Command::Demo(args) => commands::demo::run(args),
     }
 }

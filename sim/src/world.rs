@@ -615,17 +615,17 @@ impl World {
                 };
                 return Err(WorldError::new(ErrorCode::SafetyRejected, msg, format!("targets[{step}].q_rad[{j}]")));
             }
-            for j in 0..ARM_DOF {
-                let limit = self.config.robot.limits()[j].velocity_rad_s;
-                let speed = (t.q_rad[j] - prev[j]).abs() / dt;
+            for (j, (limits, (q, q_prev))) in self.config.robot.limits().iter().zip(t.q_rad.iter().zip(&prev)).enumerate() {
+                let limit = limits.velocity_rad_s;
+                let speed = (q - q_prev).abs() / dt;
                 if speed > limit * (1.0 + 1e-6) {
                     return Err(WorldError::new(
                         ErrorCode::SafetyRejected,
                         format!(
                             "step {step}, joint {j} (`{}`): moving {:.4} rad to {} in {dt} s is {speed:.3} rad/s, over the {limit} rad/s limit",
-                            self.config.robot.limits()[j].name,
-                            t.q_rad[j] - prev[j],
-                            t.q_rad[j]
+                            limits.name,
+                            q - q_prev,
+                            q
                         ),
                         format!("targets[{step}].q_rad[{j}]"),
                     ));
@@ -937,7 +937,7 @@ impl World {
         let solids = self.solids();
         let out = self.renderer.render(&self.camera, &self.config.table, &solids, &self.appearance);
         self.frame_seq += 1;
-        let frame = Frame {
+        Frame {
             header: FrameHeader {
                 v: PROTOCOL_VERSION,
                 camera: self.camera.name.clone(),
@@ -949,8 +949,7 @@ impl World {
             rgb: out.rgb,
             depth: out.depth,
             instance: Some(out.instance),
-        };
-        frame
+        }
     }
 }
 

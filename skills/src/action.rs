@@ -257,8 +257,10 @@ async fn serve_goal(query: Query, skill: Arc<dyn Skill>, running: Arc<Mutex<Opti
         )
     });
     tracing::info!(goal_id = %goal_id, outcome = ?result.outcome, cause = ?result.cause, chunks = result.chunks, "goal ended");
-    send_reply(&query, &SkillReply::Result { v: PROTOCOL_VERSION, result });
+    // Free the server before the result goes out: a client may send its next goal the
+    // moment it reads the result.
     let _ = done_tx.send(true);
+    send_reply(&query, &SkillReply::Result { v: PROTOCOL_VERSION, result });
     drop(query);
 }
 

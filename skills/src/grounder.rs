@@ -313,7 +313,7 @@ impl Grounder for RemoteGrounder {
             .iter()
             .enumerate()
             .map(|(i, p)| {
-                if !(rep.scores[i] > 0.0) {
+                if rep.scores[i].is_nan() || rep.scores[i] <= 0.0 {
                     return None;
                 }
                 let [x0, y0, x1, y1] = rep.boxes[i];

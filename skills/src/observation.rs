@@ -23,7 +23,9 @@
 //!   2D boxes `u_i` (continuous areas);
 //! - `silhouette_cover[r*G + c]`: the fraction of the cell's pixels whose centre lies in the
 //!   robot silhouette (the robot's URDF primitives posed by forward kinematics at `q_rad`,
-//!   `gripper_width_m`, projected with the camera calibration);
+//!   `gripper_width_m`, projected with the camera calibration; geometry, not visibility:
+//!   robot parts hidden behind objects count, parts nearer than 1 cm to the camera are
+//!   clipped away);
 //! - `cell_kept[r*G + c]` = `box_cover >= 0.30 || silhouette_cover > 0.10`
 //!   ([`cell_is_kept`]; thresholds [`ObservationConfig::box_cover_min`],
 //!   [`ObservationConfig::silhouette_cover_min`]; decided in f64 before the covers are
@@ -46,9 +48,11 @@
 //! sampled into `points_base` (base frame, metres, f32): without replacement when there
 //! are at least `P`, `P` draws with replacement when there are fewer, none when there are
 //! none. Slot `i` samples with `ChaCha8Rng::seed_from_u64(seed)` on stream `i`
-//! (`set_stream(i)`), so a seed gives the same sample bit for bit. An absent slot has
-//! `present = false`, an all-zero descriptor and no points (the head puts its learned null
-//! token in all of the slot's token positions).
+//! (`set_stream(i)`): `rand::seq::index::sample(rng, n, P)` (rand 0.8) picks the indices
+//! into the crop (in row-major pixel order) without replacement, `P` calls of
+//! `rng.gen_range(0..n)` with replacement; so a seed gives the same sample bit for bit.
+//! An absent slot has `present = false`, an all-zero descriptor and no points (the head
+//! puts its learned null token in all of the slot's token positions).
 //!
 //! The descriptor `z_i` (f32, [`descriptor_len`]`(F)` values, 576 for `F` = 8;
 //! offsets in [`DescriptorLayout`]):

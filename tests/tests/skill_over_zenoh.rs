@@ -2,6 +2,8 @@
 //! puts a block in a bowl with feedback for every chunk, cancel, a killed skill noticed
 //! as lost within a second, failures named by their cause, and bad goals refused.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 use std::time::{Duration, Instant};
 
 use gam_core::bus;

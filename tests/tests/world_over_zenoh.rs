@@ -2,6 +2,8 @@
 //! loopback TCP: a pick-and-place that makes `inside` true, and bad input that gets
 //! error replies while the world keeps serving.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 use std::time::Duration;
 
 use gam_core::bus::{self, BusError};
@@ -38,7 +40,7 @@ async fn pick_block_into_bowl_across_processes() {
     let inst = frame.instance.as_ref().unwrap();
     let block = reply.objects.iter().find(|o| o.id == "block_red").unwrap().clone();
     let bowl = reply.objects.iter().find(|o| o.id == "bowl_red").unwrap().clone();
-    assert!(inst.data.iter().any(|&i| i == block.instance_id), "the block is visible");
+    assert!(inst.data.contains(&block.instance_id), "the block is visible");
     assert!(world.frame(false).await.unwrap().instance.is_none(), "instance ids only on request");
 
     let inside = [Predicate::Inside { object: "block_red".into(), container: "bowl_red".into() }];

@@ -44,3 +44,99 @@ pub fn render(args: RenderArgs) -> Result<()> {
     );
     Ok(())
 }
+
+#[derive(Debug, clap::Args)]
+pub struct SkillRttArgs {
+    /// Goals to send.
+    #[arg(long, default_value_t = 300)]
+    pub goals: usize,
+}
+
+/// A skill that answers at once: one feedback, then the result. It measures the
+/// protocol (goal -> accepted -> feedback over loopback TCP), not a policy.
+struct EchoSkill;
+
+#[async_trait::async_trait]
+impl gam_skills::action::Skill for EchoSkill {
+    async fn validate(&self, _goal: &gam_core::skill_wire::SkillGoal) -> Result<(), gam_core::wire::ErrorReply> {
+        Ok(())
+    }
+
+    async fn run(
+        &self,
+        goal: gam_core::skill_wire::SkillGoal,
+        ctx: gam_skills::action::GoalContext,
+    ) -> gam_core::skill_wire::SkillResult {
+        use gam_core::skill_wire::{Phase, SkillFeedback, SkillResult};
+        ctx.send_feedback(SkillFeedback {
+            goal_id: goal.goal_id.clone(),
+            chunk_index: 0,
+            phase: Phase::Approach,
+            grounded: Vec::new(),
+            prompts: Vec::new(),
+            frame_seq: 0,
+            state: gam_core::wire::RobotState {
+                v: gam_core::PROTOCOL_VERSION,
+                seq: 0,
+                stamp_s: 0.0,
+                q_rad: gam_core::robot::PANDA_READY_Q,
+                gripper_width_m: 0.08,
+            },
+        });
+        SkillResult::succeeded(&goal.goal_id, 1, 0.0)
+    }
+}
+
+#[allow(clippy::print_stdout)]
+pub fn skill_rtt(args: SkillRttArgs) -> Result<()> {
+    use gam_core::bus::{self, BusConfig};
+    use gam_core::skill_wire::{FrameRef, SkillGoal, SkillLimits, SkillTarget};
+    use gam_skills::action::{GoalEvent, SkillClient, SkillServer};
+    anyhow::ensure!(args.goals > 0, "--goals must be at least 1");
+    super::runtime()?.block_on(async move {
+        let port = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port();
+        let server_session = bus::open(&BusConfig::serve_on(port)).await?;
+        let client_session = bus::open(&BusConfig::connect_to(port)).await?;
+        let keys = gam_core::KeySpace::new("bench/rtt")?;
+        let _server = SkillServer::start(&server_session, &keys, "echo", std::sync::Arc::new(EchoSkill)).await?;
+        let client = SkillClient::new(client_session.clone(), keys, "echo");
+        client.wait_alive(std::time::Duration::from_secs(10)).await?;
+        let mut ms = Vec::with_capacity(args.goals);
+        for i in 0..args.goals + 20 {
+            let goal = SkillGoal {
+                v: gam_core::PROTOCOL_VERSION,
+                goal_id: format!("b{i}"),
+                operation: "bench".into(),
+                targets: vec![SkillTarget {
+                    role: "object".into(),
+                    label: String::new(),
+                    frame: FrameRef { camera: "front".into(), seq: None },
+                    points: vec![gam_core::PixelPoint::new(1.0, 1.0)],
+                    box_2d: None,
+                }],
+                limits: SkillLimits::default(),
+                preempt: false,
+            };
+            let t = Instant::now();
+            let mut handle = client.send(&goal).await?;
+            let first = handle.next().await?;
+            let dt = t.elapsed().as_secs_f64() * 1e3;
+            anyhow::ensure!(matches!(first, GoalEvent::Feedback(_)), "expected feedback first");
+            handle.result().await?;
+            if i >= 20 {
+                ms.push(dt);
+            }
+        }
+        ms.sort_by(f64::total_cmp);
+        let at = |q: f64| ms[((ms.len() - 1) as f64 * q).round() as usize];
+        println!(
+            "skill goal -> first feedback over loopback TCP (two sessions, echo skill, no world execute), {} goals: p50 {:.3} ms, p99 {:.3} ms (target p50 < 1 ms)",
+            ms.len(),
+            at(0.5),
+            at(0.99)
+        );
+        client_session.close().await.map_err(|e| anyhow::anyhow!("{e}"))?;
+        server_session.close().await.map_err(|e| anyhow::anyhow!("{e}"))?;
+        Ok(())
+    })
+}

@@ -1,35 +1,59 @@
-//! `gam demo`: the embedded world served over zenoh in this process, and a scripted
-//! pick-and-place (IK on the true poses) driving it through the same protocol a robot
-//! bridge serves. It writes the camera frames before and after as PNG.
+//! `gam demo`: the embedded world and the GAM skill served over zenoh in this process,
+//! and a client that sorts the four blocks into bowls by sending one skill goal per
+//! block. Targets are chosen as 2D points on the visible pixels of each object's
+//! instance mask (an oracle selection); everything else (tracking, grounding, observation,
+//! expert head, lockstep execution) is the real pipeline. Frames are written as PNG.
 
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use gam_core::bus::{self, BusConfig};
 use gam_core::keys::KeySpace;
-use gam_core::robot::RobotModel;
-use gam_core::wire::{Frame, Predicate};
+use gam_core::skill_wire::{FrameRef, Outcome, SkillGoal, SkillLimits, SkillTarget};
+use gam_core::wire::{Frame, ObjectTruth, Predicate, PROTOCOL_VERSION};
 use gam_core::world_client::WorldClient;
 use gam_sim::server::WorldServer;
 use gam_sim::world::{World, WorldConfig};
+use gam_skills::action::SkillClient;
+
+use super::serve::SkillComponents;
 
 #[derive(Debug, clap::Args)]
 pub struct DemoArgs {
     /// Where the frames go.
     #[arg(long, default_value = "runs/demo")]
     pub out: PathBuf,
-    /// The block to move.
-    #[arg(long, default_value = "block_red")]
-    pub object: String,
-    /// The bowl to put it in.
-    #[arg(long, default_value = "bowl_red")]
-    pub into: String,
+    #[command(flatten)]
+    pub skill: SkillComponents,
 }
 
 fn save_png(frame: &Frame, path: &Path) -> Result<()> {
     let img = image::RgbImage::from_raw(frame.rgb.width_px, frame.rgb.height_px, frame.rgb.data.clone())
         .context("frame size does not match its pixels")?;
     img.save(path).with_context(|| format!("writing {}", path.display()))
+}
+
+/// A visible pixel of the object: the pixel of its instance mask nearest to the mask's
+/// centroid (what an oracle selection would point at).
+fn point_on(frame: &Frame, o: &ObjectTruth) -> Result<gam_core::PixelPoint> {
+    let inst = frame.instance.as_ref().context("the frame has no instance ids")?;
+    let w = inst.width_px as usize;
+    let pixels: Vec<(f64, f64)> = inst
+        .data
+        .iter()
+        .enumerate()
+        .filter(|(_, &id)| id == o.instance_id)
+        .map(|(i, _)| ((i % w) as f64, (i / w) as f64))
+        .collect();
+    anyhow::ensure!(!pixels.is_empty(), "`{}` is not visible", o.id);
+    let n = pixels.len() as f64;
+    let (cx, cy) = pixels.iter().fold((0.0, 0.0), |a, p| (a.0 + p.0 / n, a.1 + p.1 / n));
+    let best = pixels
+        .iter()
+        .min_by(|a, b| ((a.0 - cx).hypot(a.1 - cy)).total_cmp(&(b.0 - cx).hypot(b.1 - cy)))
+        .copied()
+        .unwrap_or((cx, cy));
+    Ok(gam_core::PixelPoint::new(best.0, best.1))
 }
 
 #[allow(clippy::print_stdout)]
@@ -39,36 +63,60 @@ pub fn run(args: DemoArgs) -> Result<()> {
         let session = bus::open(&BusConfig::default()).await?;
         let keys = KeySpace::default();
         let server = WorldServer::start(&session, World::new(WorldConfig::panda()?), keys.clone()).await?;
-        let world = WorldClient::new(session.clone(), keys, "front");
-        let reply = world.reset(&gam_sim::scenes::sort_into_bowls(), 0).await?;
-        let find = |id: &str| reply.objects.iter().find(|o| o.id == id).cloned();
-        let object = find(&args.object).with_context(|| format!("no object `{}` in the scene", args.object))?;
-        let bowl = find(&args.into).with_context(|| format!("no object `{}` in the scene", args.into))?;
+        let world = WorldClient::new(session.clone(), keys.clone(), "front");
+        world.reset(&gam_sim::scenes::sort_into_bowls(), 0).await?;
+        let (skill_server, tracker_service) = super::serve::start_gam_skill(&session, &keys, &args.skill).await?;
+        let skill = SkillClient::new(session.clone(), keys.clone(), "gam");
+        skill.wait_alive(std::time::Duration::from_secs(10)).await?;
         save_png(&world.frame(false).await?, &args.out.join("before.png"))?;
-        let mut robot = RobotModel::panda()?;
-        let dest = bowl.box_base.center_m;
-        let targets = gam_sim::script::pick_and_place(
-            &mut robot,
-            reply.state.q_rad,
-            reply.control_period_s,
-            &object.box_base,
-            [dest[0], dest[1]],
-            bowl.box_base.center_m[2] + 0.02,
-        )?;
-        for chunk in targets.chunks(16) {
-            let r = world.execute(chunk).await?;
+        let mut placed = 0;
+        let pairs = [("block_red", "bowl_red"), ("block_green", "bowl_green"), ("block_blue", "bowl_blue"), ("block_yellow", "bowl_green")];
+        for (i, (block, bowl)) in pairs.iter().enumerate() {
+            let truth = world.truth(&[]).await?;
+            let frame = world.frame(true).await?;
+            let find = |id: &str| truth.objects.iter().find(|o| o.id == id).cloned().with_context(|| format!("no `{id}`"));
+            let (b, w) = (find(block)?, find(bowl)?);
+            let target = |role: &str, label: &str, p| SkillTarget {
+                role: role.into(),
+                label: label.into(),
+                frame: FrameRef { camera: "front".into(), seq: Some(frame.header.seq) },
+                points: vec![p],
+                box_2d: None,
+            };
+            let goal = SkillGoal {
+                v: PROTOCOL_VERSION,
+                goal_id: format!("demo-{i}"),
+                operation: format!("pick up the {} and place it in the {}", block.replace('_', " "), bowl.replace('_', " ")),
+                targets: vec![
+                    target("object", block, point_on(&frame, &b)?),
+                    target("destination", bowl, point_on(&frame, &w)?),
+                ],
+                limits: SkillLimits::default(),
+                preempt: false,
+            };
+            let result = skill.run(&goal, |_| {}).await?;
+            let inside = world
+                .truth(&[Predicate::Inside { object: (*block).into(), container: (*bowl).into() }])
+                .await?
+                .values[0];
+            placed += usize::from(inside);
             println!(
-                "executed {} steps: t = {:.1} s, gripper {:.3} m",
-                r.executed_steps, r.state.stamp_s, r.state.gripper_width_m
+                "{}: {:?}{} after {} chunks; inside({block}, {bowl}) = {inside}",
+                goal.operation,
+                result.outcome,
+                result.cause.map(|c| format!(" ({})", c.as_str())).unwrap_or_default(),
+                result.chunks
             );
+            if result.outcome != Outcome::Succeeded {
+                println!("  {}", result.message);
+            }
         }
-        let truth =
-            world.truth(&[Predicate::Inside { object: args.object.clone(), container: args.into.clone() }]).await?;
         save_png(&world.frame(false).await?, &args.out.join("after.png"))?;
-        println!("inside({}, {}) = {}; frames in {}", args.object, args.into, truth.values[0], args.out.display());
+        println!("{placed}/{} blocks in their bowls; frames in {}", pairs.len(), args.out.display());
+        drop(skill_server);
+        drop(tracker_service);
         server.shutdown();
         session.close().await.map_err(|e| anyhow::anyhow!("closing the session: {e}"))?;
-        anyhow::ensure!(truth.values[0], "the object did not end up inside the container");
         Ok(())
     })
 }

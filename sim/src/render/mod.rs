@@ -8,12 +8,16 @@
 //! threads, clocks or randomness), and a few milliseconds per frame on one CPU core.
 //!
 //! Pipeline (deferred shading):
-//! 1. Each solid's closed mesh is tessellated once and cached by its geometry
-//!    ([`mesh`]); its vertices are transformed into the camera frame once per frame.
+//! 1. Each solid's mesh is tessellated once and cached by its geometry (module `mesh`);
+//!    its vertices are transformed into the camera frame once per frame. Every mesh is a
+//!    closed, outward-wound surface: open solids (bowl, cup, bin) are thick shells with
+//!    outer wall, rim, inner wall and floor, so culling back faces never makes them look
+//!    hollow, and the inside of a bowl or bin is drawn by its own inward-facing faces.
 //! 2. Front-facing triangles are clipped (near plane z = 0.01 m, and a guard band) and
 //!    scan-converted with fixed-point edge functions into a 1/z buffer that keeps, per
-//!    pixel, the nearest triangle's shading record ([`raster`]). Depth is the triangle
-//!    plane's z at the pixel centre.
+//!    pixel, the nearest triangle's shading record (module `raster`). Depth is the
+//!    triangle plane's z at the pixel centre, so a back-projected pixel lies on the
+//!    surface; vertices lie on the true surface, so facets lie inside curved solids.
 //! 3. One pass over the pixels shades the nearest surface: solids with their colour and
 //!    Gouraud-interpolated Lambert lighting, the table with its texture at the hit point's
 //!    base (x, y), and everything else with the background texture on a floor plane at
@@ -67,6 +71,7 @@ pub struct Solid {
     pub instance_id: u16,
     /// Albedo.
     pub color_rgb: [u8; 3],
+    /// Shape and size, in the solid's own frame.
     pub geometry: SolidGeometry,
     /// The solid's frame in the robot base frame.
     pub T_base_solid: Isometry3<f64>,
@@ -76,15 +81,20 @@ pub struct Solid {
 /// base-frame (x, y) metres.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TableSpec {
+    /// Extent along base x, metres (min, max).
     pub x_range_m: [f64; 2],
+    /// Extent along base y, metres (min, max).
     pub y_range_m: [f64; 2],
+    /// Slab thickness below z = 0, metres.
     pub thickness_m: f64,
+    /// Written into the instance image where the table is nearest.
     pub instance_id: u16,
 }
 
 /// One rendered frame.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RenderOutput {
+    /// Shaded colour.
     pub rgb: Rgb8Image,
     /// Camera z of the nearest surface, metres; NaN where nothing (table or solid) is hit.
     pub depth: DepthImage,
@@ -364,7 +374,7 @@ impl Renderer {
                     let xd = x as f64;
                     let ray = [row_ray[0] + xd * dx[0], row_ray[1] + xd * dx[1], row_ray[2] + xd * dx[2]];
                     let t = (FLOOR_Z_M - eye[2]) / ray[2];
-                    if !(t > 0.0 && t.is_finite()) {
+                    if t.is_nan() || t <= 0.0 || t.is_infinite() {
                         px.copy_from_slice(&bg_base);
                         continue;
                     }
@@ -416,6 +426,7 @@ impl Light {
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used)]
 mod tests {
     use gam_core::nalgebra::{Point3, UnitQuaternion};
     use gam_core::robot::{PosedShape, RobotModel, Shape, PANDA_READY_Q};
@@ -844,6 +855,45 @@ mod tests {
         }
     }
 
+    #[test]
+    fn render_is_watertight() {
+        // The table filling the whole view: every pixel is the table (no cracks).
+        let down = CameraModel::look_at(
+            "down",
+            Intrinsics::from_hfov(320, 240, 50f64.to_radians()),
+            Point3::new(0.37, 0.013, 0.4),
+            Point3::new(0.371, 0.0, 0.0),
+        );
+        let mut r = Renderer::new();
+        let out = r.render(&down, &table(), &[], &Appearance::default());
+        assert!(out.instance.data.iter().all(|&i| i == TABLE_ID));
+        // Convex solids close to the camera, no table: each row of a silhouette is one
+        // unbroken run of pixels.
+        let cam = camera();
+        let eye = cam.T_base_camera().translation.vector;
+        let forward = cam.T_base_camera().rotation * Vector3::z();
+        let c = eye + forward * 0.5;
+        let none = TableSpec { x_range_m: [0.0, 0.0], ..table() };
+        let shapes = [
+            SolidGeometry::Sphere { radius_m: 0.1 },
+            SolidGeometry::Cylinder { radius_m: 0.08, length_m: 0.2 },
+            SolidGeometry::Box { size_m: [0.1, 0.15, 0.2] },
+        ];
+        for g in shapes {
+            let s = solid(60, [200, 200, 200], g, pose([c.x, c.y, c.z], [0.3, 0.7, 0.2]));
+            let out = r.render(&cam, &none, std::slice::from_ref(&s), &Appearance::default());
+            let mut n = 0;
+            for row in out.instance.data.chunks_exact(640) {
+                let cols: Vec<usize> = (0..640).filter(|&x| row[x] == 60).collect();
+                if let (Some(&a), Some(&b)) = (cols.first(), cols.last()) {
+                    assert_eq!(cols.len(), b - a + 1, "{g:?}: crack in a row");
+                    n += cols.len();
+                }
+            }
+            assert!(n > 5000, "{g:?}: {n} px");
+        }
+    }
+
     /// The benchmark scene: robot at ready, table, 8 objects.
     fn speed_scene() -> Vec<Solid> {
         let mut s = robot_solids(&robot_shapes());
@@ -924,7 +974,7 @@ mod tests {
             solids.len(),
             ms_into[ms_into.len() / 2]
         );
-        assert!(out.instance.data.iter().any(|&i| i == 17));
+        assert!(out.instance.data.contains(&17));
         assert!(best <= 10.0, "median {best:.2} ms > 10 ms");
     }
 }

@@ -254,7 +254,7 @@ impl Raster {
             let d = dot(n, p0);
             // Front faces have the camera (origin) on their outward side: d < 0. This
             // also drops edge-on triangles and NaN.
-            if !(d < 0.0) {
+            if d.is_nan() || d >= 0.0 {
                 continue;
             }
             // 1/z on the plane n.p = d along the ray (u, v, 1): (n . ray) / d.
