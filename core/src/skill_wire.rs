@@ -231,8 +231,16 @@ pub struct CancelRequest {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct LabelledPoint {
+    /// The role of the point; several points may share one.
     pub label: String,
     pub point: PixelPoint,
+}
+
+impl LabelledPoint {
+    /// A labelled point at (`x_px`, `y_px`).
+    pub fn new(label: impl Into<String>, x_px: f64, y_px: f64) -> Self {
+        Self { label: label.into(), point: PixelPoint::new(x_px, y_px) }
+    }
 }
 
 /// `tracker/<name>/reinit`: replace all tracks with these points on the named frame.

@@ -42,6 +42,8 @@ enum Bench {
     Render(commands::bench::RenderArgs),
     /// Skill goal -> first feedback round trip over loopback (protocol only).
     SkillRtt(commands::bench::SkillRttArgs),
+    /// GAM observation building for a 640x480 frame and four objects.
+    Observation(commands::bench::ObservationArgs),
 }
 
 fn main() -> Result<()> {
@@ -58,6 +60,7 @@ fn main() -> Result<()> {
         Command::Serve { what: Serve::Skill(args) } => commands::serve::skill(args),
         Command::Bench { what: Bench::Render(args) } => commands::bench::render(args),
         Command::Bench { what: Bench::SkillRtt(args) } => commands::bench::skill_rtt(args),
+        Command::Bench { what: Bench::Observation(args) } => commands::bench::observation(args),
         Command::Demo(args) => commands::demo::run(args),
     }
 }

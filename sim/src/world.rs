@@ -615,7 +615,9 @@ impl World {
                 };
                 return Err(WorldError::new(ErrorCode::SafetyRejected, msg, format!("targets[{step}].q_rad[{j}]")));
             }
-            for (j, (limits, (q, q_prev))) in self.config.robot.limits().iter().zip(t.q_rad.iter().zip(&prev)).enumerate() {
+            for (j, (limits, (q, q_prev))) in
+                self.config.robot.limits().iter().zip(t.q_rad.iter().zip(&prev)).enumerate()
+            {
                 let limit = limits.velocity_rad_s;
                 let speed = (q - q_prev).abs() / dt;
                 if speed > limit * (1.0 + 1e-6) {

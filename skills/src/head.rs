@@ -14,7 +14,7 @@ use gam_core::robot::{RobotModel, ARM_DOF};
 use gam_core::skill_wire::{FailureCause, Phase};
 use gam_core::wire::ActionTarget;
 
-use crate::observation::{Observation, POINT_FEATURE_DIM};
+use crate::observation::{DescriptorLayout, Observation, POINT_FEATURE_DIM};
 
 /// What the head is asked, besides the observation.
 #[derive(Debug, Clone, Copy)]
@@ -49,20 +49,19 @@ pub trait ActionHead: Send {
     fn act(&mut self, obs: &Observation, ctx: &HeadContext<'_>) -> HeadOutput;
 }
 
-/// Offsets of the descriptor fields the expert reads (see `observation` for the layout).
+/// The 3D box a detection descriptor encodes (centre, extents, 6D rotation), read at the
+/// offsets of the observation's documented layout.
 fn descriptor_box(descriptor: &[f32], fourier_freqs: usize) -> Option<OrientedBox3> {
-    let centre_at = 4;
-    let extents_at = 4 + 3 + 6 * fourier_freqs + POINT_FEATURE_DIM;
-    let rot_at = extents_at + 3;
-    if descriptor.len() < rot_at + 6 {
+    let layout = DescriptorLayout::new(fourier_freqs);
+    if descriptor.len() != layout.len {
         return None;
     }
     let f = |i: usize| f64::from(descriptor[i]);
-    let centre = Vector3::new(f(centre_at), f(centre_at + 1), f(centre_at + 2));
-    let extents = Vector3::new(f(extents_at), f(extents_at + 1), f(extents_at + 2));
+    let centre = Vector3::new(f(layout.center), f(layout.center + 1), f(layout.center + 2));
+    let extents = Vector3::new(f(layout.extents), f(layout.extents + 1), f(layout.extents + 2));
     let mut r6 = [0.0; 6];
     for (k, r) in r6.iter_mut().enumerate() {
-        *r = f(rot_at + k);
+        *r = f(layout.rotation_6d + k);
     }
     let rot = rotation_from_6d(&r6)?;
     Some(OrientedBox3::new(centre, extents, rot))
@@ -379,5 +378,53 @@ impl ActionHead for ExpertHead {
             }
         }
         Self::fail(FailureCause::Internal, format!("the expert made no progress in phase {:?}", self.phase))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::observation::{object_descriptor, GroundedObject};
+    use gam_core::Box2;
+
+    #[test]
+    fn the_expert_reads_the_box_back_from_the_descriptor() {
+        let b = OrientedBox3::new(
+            Vector3::new(0.45, -0.12, 0.02),
+            Vector3::new(0.04, 0.05, 0.04),
+            UnitQuaternion::from_euler_angles(0.0, 0.0, 0.3),
+        );
+        let g = GroundedObject {
+            role: "object".into(),
+            label: "red block".into(),
+            box_2d: Box2::new(10.0, 20.0, 30.0, 40.0),
+            box_base: b,
+            score: 1.0,
+        };
+        let d = object_descriptor(&g, 640, 480, 8);
+        let back = descriptor_box(&d, 8).unwrap();
+        assert!((back.center() - b.center()).norm() < 1e-6);
+        assert!((back.extents() - b.extents()).norm() < 1e-6);
+        assert!(back.rotation().angle_to(&b.rotation()) < 1e-5);
+        assert!(descriptor_box(&d[..100], 8).is_none());
+    }
+
+    #[test]
+    fn operations_from_text() {
+        assert_eq!(Operation::parse("pick up the object and place it in the bowl", true), Operation::PickPlace);
+        assert_eq!(Operation::parse("pick up the cup", false), Operation::PickUp);
+        assert_eq!(Operation::parse("lift it", true), Operation::PickPlace);
+    }
+
+    #[test]
+    fn grasp_yaw_folds_quarter_turns() {
+        for yaw in [0.2, 0.2 + std::f64::consts::FRAC_PI_2, 0.2 - std::f64::consts::PI] {
+            let b = OrientedBox3::new(
+                Vector3::zeros(),
+                Vector3::new(0.04, 0.04, 0.04),
+                UnitQuaternion::from_euler_angles(0.0, 0.0, yaw),
+            );
+            assert!((ExpertHead::grasp_yaw(&b) - 0.2).abs() < 1e-9, "{yaw}");
+        }
     }
 }

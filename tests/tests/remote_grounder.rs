@@ -47,7 +47,16 @@ async fn remote_grounder_round_trip_matches_truth() {
                         let q = b.rotation_wxyz;
                         rep.boxes.push([x - 10.0, y - 10.0, x + 10.0, y + 10.0]);
                         rep.boxes3d.push([
-                            b.center_m[0], b.center_m[1], b.center_m[2], b.extents_m[0], b.extents_m[1], b.extents_m[2], q[0], q[1], q[2], q[3],
+                            b.center_m[0],
+                            b.center_m[1],
+                            b.center_m[2],
+                            b.extents_m[0],
+                            b.extents_m[1],
+                            b.extents_m[2],
+                            q[0],
+                            q[1],
+                            q[2],
+                            q[3],
                         ]);
                         rep.scores.push(0.9);
                     }
@@ -59,7 +68,10 @@ async fn remote_grounder_round_trip_matches_truth() {
                 }
             }
             let depth = codec::f32_to_le_bytes(&vec![1.5f32; 640 * 480]);
-            let out = codec::encode_bulk(&rep, &[BlobRef { name: "depth", dtype: DType::F32, shape: &[480, 640], bytes: &depth }]);
+            let out = codec::encode_bulk(
+                &rep,
+                &[BlobRef { name: "depth", dtype: DType::F32, shape: &[480, 640], bytes: &depth }],
+            );
             query.reply(query.key_expr().clone(), out).wait().unwrap();
         })
         .await

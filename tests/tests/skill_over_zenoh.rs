@@ -124,6 +124,70 @@ async fn goal_cancel_failures_and_bad_goals() {
     let seq_after = rig.world.state().await.unwrap().seq;
     assert!(seq_after - seq_at_cancel <= 8, "moved {} steps after the cancel", seq_after - seq_at_cancel);
 
+    // 2b. A second goal while one runs is refused (busy) unless it asks to preempt.
+    let (obj, dest) = block_and_bowl(&rig, "block_green", "bowl_red").await;
+    let mut first =
+        rig.skill.send(&goal("p1", "put the object in the bowl", vec![obj.clone(), dest.clone()])).await.unwrap();
+    assert!(matches!(first.next().await.unwrap(), GoalEvent::Feedback(_)));
+    match rig.skill.send(&goal("p2", "put the object in the bowl", vec![obj.clone(), dest.clone()])).await {
+        Err(SkillError::Refused(e)) => {
+            assert_eq!(e.error.code, ErrorCode::Busy);
+            assert!(e.error.message.contains("p1") && e.error.message.contains("preempt"), "{}", e.error.message);
+        }
+        other => panic!("expected busy, got {other:?}"),
+    }
+    let mut g3 = goal("p3", "put the object in the bowl", vec![obj, dest]);
+    g3.preempt = true;
+    let second = rig.skill.send(&g3).await.unwrap();
+    let r1 = first.result().await.unwrap();
+    assert_eq!(r1.outcome, Outcome::Cancelled, "the preempted goal ends cancelled: {r1:?}");
+    let r3 = second.result().await.unwrap();
+    assert_eq!(r3.outcome, Outcome::Succeeded, "{r3:?}");
+
+    // 2c. The tracker is reinitialised over zenoh; a reinit with a bad point is refused.
+    let frame = rig.world.frame(false).await.unwrap();
+    let reinit = |points: Vec<(&str, f64, f64)>, seq: Option<u64>| gam_core::skill_wire::TrackerReinit {
+        v: PROTOCOL_VERSION,
+        frame: FrameRef { camera: "front".into(), seq },
+        points: points
+            .into_iter()
+            .map(|(l, x, y)| gam_core::skill_wire::LabelledPoint { label: l.into(), point: PixelPoint::new(x, y) })
+            .collect(),
+    };
+    let t = Duration::from_secs(10);
+    let key = rig.keys.tracker_reinit("lk");
+    let ack: gam_core::skill_wire::TrackerAck = bus::query_json(
+        &rig.session,
+        &key,
+        &reinit(vec![("object", 300.0, 220.0), ("destination", 180.0, 280.0)], Some(frame.header.seq)),
+        t,
+    )
+    .await
+    .unwrap();
+    assert_eq!((ack.tracker.as_str(), ack.points, ack.frame_seq), ("lk", 2, frame.header.seq));
+    match bus::query_json::<_, gam_core::skill_wire::TrackerAck>(
+        &rig.session,
+        &key,
+        &reinit(vec![("object", 900.0, 1.0)], None),
+        t,
+    )
+    .await
+    {
+        Err(bus::BusError::Remote { reply, .. }) => assert_eq!(reply.error.field.as_deref(), Some("points")),
+        other => panic!("expected an error reply, got {other:?}"),
+    }
+    match bus::query_json::<_, gam_core::skill_wire::TrackerAck>(
+        &rig.session,
+        &key,
+        &reinit(vec![("object", 1.0, 1.0)], Some(frame.header.seq + 100)),
+        t,
+    )
+    .await
+    {
+        Err(bus::BusError::Remote { reply, .. }) => assert_eq!(reply.error.code, ErrorCode::InvalidState),
+        other => panic!("expected an error reply, got {other:?}"),
+    }
+
     // 3. A point that misses every object: target-not-grounded.
     rig.world.reset(&gam_sim::scenes::sort_into_bowls(), 1).await.unwrap();
     let frame = rig.world.frame(false).await.unwrap();

@@ -140,3 +140,76 @@ pub fn skill_rtt(args: SkillRttArgs) -> Result<()> {
         Ok(())
     })
 }
+
+#[derive(Debug, clap::Args)]
+pub struct ObservationArgs {
+    /// Observations to build.
+    #[arg(long, default_value_t = 300)]
+    pub iterations: usize,
+}
+
+/// Builds GAM observations for a rendered 640x480 frame of the sorting scene with four
+/// grounded objects (true boxes; 2D boxes from the instance masks).
+#[allow(clippy::print_stdout)]
+pub fn observation(args: ObservationArgs) -> Result<()> {
+    use gam_skills::observation::{GroundedObject, ObservationBuilder, ObservationConfig, ObservationInput};
+    anyhow::ensure!(args.iterations > 0, "--iterations must be at least 1");
+    let mut world = World::new(WorldConfig::panda()?);
+    world.reset(&gam_sim::scenes::sort_into_bowls(), 0).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let frame = world.frame();
+    let inst = frame.instance.as_ref().ok_or_else(|| anyhow::anyhow!("no instance ids"))?;
+    let mut objects = Vec::new();
+    for o in world.objects().iter().filter(|o| o.id.starts_with("block") || o.id == "bowl_green").take(4) {
+        let w = inst.width_px as usize;
+        let px: Vec<(f64, f64)> = inst
+            .data
+            .iter()
+            .enumerate()
+            .filter(|(_, &id)| id == o.instance_id)
+            .map(|(i, _)| ((i % w) as f64, (i / w) as f64))
+            .collect();
+        let b = gam_core::Box2::around(px.iter().map(|&(x, y)| gam_core::PixelPoint::new(x, y)))
+            .ok_or_else(|| anyhow::anyhow!("`{}` is not visible", o.id))?;
+        objects.push(Some(GroundedObject {
+            role: "object".into(),
+            label: o.id.clone(),
+            box_2d: b,
+            box_base: o.box_base,
+            score: 1.0,
+        }));
+    }
+    let features = gam_skills::grounder::pixel_features(&frame);
+    let camera = frame.camera();
+    let config = ObservationConfig { max_objects: objects.len(), ..Default::default() };
+    let mut builder = ObservationBuilder::new(config, gam_core::robot::RobotModel::panda()?);
+    let state = world.state();
+    let input = ObservationInput {
+        camera: &camera,
+        depth: &frame.depth,
+        features: &features,
+        objects: &objects,
+        q_rad: state.q_rad,
+        gripper_width_m: state.gripper_width_m,
+        prev_q_rad: state.q_rad,
+        prev_gripper_width_m: state.gripper_width_m,
+    };
+    let mut ms = Vec::with_capacity(args.iterations);
+    let mut kept = 0;
+    for _ in 0..args.iterations + 10 {
+        let t = Instant::now();
+        let obs = builder.build(&input)?;
+        ms.push(t.elapsed().as_secs_f64() * 1e3);
+        kept = obs.kept_cells();
+        std::hint::black_box(&obs);
+    }
+    let ms = ms.split_off(10);
+    let (p50, p90, min) = summary(ms);
+    println!(
+        "observation {}x{} depth, {} objects, {kept} kept cells, {} builds on one thread: median {p50:.3} ms, p90 {p90:.3} ms, min {min:.3} ms (target <= 3 ms)",
+        camera.intrinsics.width_px,
+        camera.intrinsics.height_px,
+        objects.len(),
+        args.iterations
+    );
+    Ok(())
+}

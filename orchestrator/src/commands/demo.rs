@@ -70,11 +70,17 @@ pub fn run(args: DemoArgs) -> Result<()> {
         skill.wait_alive(std::time::Duration::from_secs(10)).await?;
         save_png(&world.frame(false).await?, &args.out.join("before.png"))?;
         let mut placed = 0;
-        let pairs = [("block_red", "bowl_red"), ("block_green", "bowl_green"), ("block_blue", "bowl_blue"), ("block_yellow", "bowl_green")];
+        let pairs = [
+            ("block_red", "bowl_red"),
+            ("block_green", "bowl_green"),
+            ("block_blue", "bowl_blue"),
+            ("block_yellow", "bowl_green"),
+        ];
         for (i, (block, bowl)) in pairs.iter().enumerate() {
             let truth = world.truth(&[]).await?;
             let frame = world.frame(true).await?;
-            let find = |id: &str| truth.objects.iter().find(|o| o.id == id).cloned().with_context(|| format!("no `{id}`"));
+            let find =
+                |id: &str| truth.objects.iter().find(|o| o.id == id).cloned().with_context(|| format!("no `{id}`"));
             let (b, w) = (find(block)?, find(bowl)?);
             let target = |role: &str, label: &str, p| SkillTarget {
                 role: role.into(),
@@ -86,7 +92,11 @@ pub fn run(args: DemoArgs) -> Result<()> {
             let goal = SkillGoal {
                 v: PROTOCOL_VERSION,
                 goal_id: format!("demo-{i}"),
-                operation: format!("pick up the {} and place it in the {}", block.replace('_', " "), bowl.replace('_', " ")),
+                operation: format!(
+                    "pick up the {} and place it in the {}",
+                    block.replace('_', " "),
+                    bowl.replace('_', " ")
+                ),
                 targets: vec![
                     target("object", block, point_on(&frame, &b)?),
                     target("destination", bowl, point_on(&frame, &w)?),
@@ -95,10 +105,9 @@ pub fn run(args: DemoArgs) -> Result<()> {
                 preempt: false,
             };
             let result = skill.run(&goal, |_| {}).await?;
-            let inside = world
-                .truth(&[Predicate::Inside { object: (*block).into(), container: (*bowl).into() }])
-                .await?
-                .values[0];
+            let inside =
+                world.truth(&[Predicate::Inside { object: (*block).into(), container: (*bowl).into() }]).await?.values
+                    [0];
             placed += usize::from(inside);
             println!(
                 "{}: {:?}{} after {} chunks; inside({block}, {bowl}) = {inside}",

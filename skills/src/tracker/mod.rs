@@ -23,21 +23,9 @@ use serde::{Deserialize, Serialize};
 /// The names [`by_name`] knows.
 pub const KNOWN_TRACKERS: [&str; 2] = [LkTracker::NAME, SimTruthTracker::NAME];
 
-/// A point given to a tracker, with the target role it belongs to ("object", "destination").
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct LabelledPoint {
-    /// The role of the point; several points may share one.
-    pub label: String,
-    /// Where the point is on the frame given to [`Tracker::reinit`].
-    pub point: PixelPoint,
-}
-
-impl LabelledPoint {
-    /// A labelled point at (`x_px`, `y_px`).
-    pub fn new(label: impl Into<String>, x_px: f64, y_px: f64) -> Self {
-        Self { label: label.into(), point: PixelPoint::new(x_px, y_px) }
-    }
-}
+/// A point given to a tracker, with the target role it belongs to (the wire type of
+/// `tracker/<name>/reinit`).
+pub use gam_core::skill_wire::LabelledPoint;
 
 /// A tracked point as of the tracker's latest frame.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
