@@ -5,3 +5,5 @@
 //! links `gam-sim` solely to host the embedded world server in its own process.
 
 pub mod bus_args;
+pub mod episode;
+pub mod report;

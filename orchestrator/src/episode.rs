@@ -1,0 +1,106 @@
+//! One line of `episodes.jsonl`: what an episode did, step by step. Reports are built
+//! from these lines alone, so they carry everything a report needs and nothing that
+//! varies between identical runs (no wall-clock times).
+
+use serde::{Deserialize, Serialize};
+
+/// Version of the episode line format.
+pub const EPISODE_LINE_VERSION: u32 = 1;
+
+/// In-distribution or out-of-distribution trial.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Variant {
+    Id,
+    Ood,
+}
+
+impl Variant {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Variant::Id => "id",
+            Variant::Ood => "ood",
+        }
+    }
+}
+
+/// Why a step was not completed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum StepCause {
+    /// The planner answered that there is no such target.
+    PlannerNone,
+    /// The planner failed (error, no usable point).
+    PlannerFailed,
+    /// The planner selected something else than the target.
+    PlannerWrong,
+    /// The tracker lost the target.
+    TrackerLost,
+    /// The skill could not ground the target.
+    TargetNotGrounded,
+    GraspMissed,
+    Dropped,
+    Unreachable,
+    Timeout,
+    /// A component (world, skill, tracker) disappeared.
+    Lost,
+    Internal,
+    /// The skill reported success but the evaluator's predicate is false.
+    NotAchieved,
+    /// The order rule was broken (a later target was uncovered first).
+    WrongOrder,
+    /// Not attempted: a dependency failed or the episode was aborted.
+    Skipped,
+}
+
+impl StepCause {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            StepCause::PlannerNone => "planner-none",
+            StepCause::PlannerFailed => "planner-failed",
+            StepCause::PlannerWrong => "planner-wrong",
+            StepCause::TrackerLost => "tracker-lost",
+            StepCause::TargetNotGrounded => "target-not-grounded",
+            StepCause::GraspMissed => "grasp-missed",
+            StepCause::Dropped => "dropped",
+            StepCause::Unreachable => "unreachable",
+            StepCause::Timeout => "timeout",
+            StepCause::Lost => "lost",
+            StepCause::Internal => "internal",
+            StepCause::NotAchieved => "not-achieved",
+            StepCause::WrongOrder => "wrong-order",
+            StepCause::Skipped => "skipped",
+        }
+    }
+}
+
+/// One scored step.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StepLine {
+    pub id: String,
+    pub completed: bool,
+    /// Set when not completed.
+    pub cause: Option<StepCause>,
+    /// Skill goals sent for this step.
+    pub attempts: u32,
+}
+
+/// One episode.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeLine {
+    pub v: u32,
+    /// The scenario's name.
+    pub task: String,
+    pub variant: Variant,
+    /// 0-based trial index within (task, variant).
+    pub trial: u32,
+    pub seed: u64,
+    pub planner: String,
+    pub grounder: String,
+    pub tracker: String,
+    pub steps: Vec<StepLine>,
+    /// Simulated seconds the episode took.
+    pub sim_time_s: f64,
+    /// The episode's record directory, relative to the run directory.
+    pub record: Option<String>,
+}
