@@ -12,6 +12,7 @@ pub mod codec;
 pub mod geometry;
 pub mod image;
 pub mod keys;
+pub mod planner_wire;
 pub mod robot;
 pub mod skill_wire;
 pub mod wire;

@@ -6,4 +6,6 @@
 
 pub mod bus_args;
 pub mod episode;
+pub mod evaluator;
+pub mod executor;
 pub mod report;

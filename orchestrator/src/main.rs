@@ -24,8 +24,19 @@ enum Command {
         #[command(subcommand)]
         what: Bench,
     },
-    /// Run the embedded world and a scripted pick-and-place over zenoh in this process.
+    /// Run the embedded world and skill, and sort four blocks through skill goals.
     Demo(commands::demo::DemoArgs),
+    /// Evaluate scenarios (the four paper tasks by default): episodes.jsonl and reports.
+    Eval(commands::eval::EvalArgs),
+    /// Run one episode of a scenario with a readable trace.
+    Run(commands::eval::RunArgs),
+    /// Rebuild reports from episodes.jsonl; several directories side by side.
+    Report(commands::eval::ReportArgs),
+    /// Scenario files: JSON schema, validation.
+    Scenario {
+        #[command(subcommand)]
+        what: commands::eval::ScenarioCmd,
+    },
 }
 
 #[derive(Debug, Subcommand)]
@@ -46,13 +57,29 @@ enum Bench {
     Observation(commands::bench::ObservationArgs),
 }
 
+/// Logs to stderr and ignores write errors: a closed stderr (a pipe whose reader left)
+/// must not take down the components this process hosts.
+struct LossyStderr;
+
+impl std::io::Write for LossyStderr {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        let _ = std::io::stderr().write_all(buf);
+        Ok(buf.len())
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        let _ = std::io::stderr().flush();
+        Ok(())
+    }
+}
+
 fn main() -> Result<()> {
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()
                 .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,zenoh=warn,k=warn")),
         )
-        .with_writer(std::io::stderr)
+        .with_writer(|| LossyStderr)
         .init();
     let cli = Cli::parse();
     match cli.command {
@@ -62,6 +89,10 @@ fn main() -> Result<()> {
         Command::Bench { what: Bench::SkillRtt(args) } => commands::bench::skill_rtt(args),
         Command::Bench { what: Bench::Observation(args) } => commands::bench::observation(args),
         Command::Demo(args) => commands::demo::run(args),
+        Command::Eval(args) => commands::eval::eval(args),
+        Command::Run(args) => commands::eval::run(args),
+        Command::Report(args) => commands::eval::report_cmd(args),
+        Command::Scenario { what } => commands::eval::scenario(what),
     }
 }
 

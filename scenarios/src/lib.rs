@@ -346,7 +346,7 @@ fn validate(f: &ScenarioFile, src: &str, file: &str) -> Result<(), ScenarioError
                 }
             }
         }
-        if s.attempts == 0 || !(s.time_limit_s > 0.0) {
+        if s.attempts == 0 || s.time_limit_s.is_nan() || s.time_limit_s <= 0.0 {
             return Err(c.at(&s.id, &format!("steps[{i}]"), "attempts and time_limit_s must be > 0".into(), None));
         }
     }
@@ -436,17 +436,7 @@ pub struct ObjectInfo {
     pub distractor: bool,
 }
 
-/// A target query of a step, resolved for a trial.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct TargetQuery {
-    pub role: String,
-    pub text: String,
-    pub form: QueryForm,
-    /// The object id it refers to (oracle planners and evaluators only).
-    pub referent: Option<String>,
-    pub candidates: Vec<String>,
-    pub position_m: Option<[f64; 2]>,
-}
+pub use gam_core::planner_wire::TargetQuery;
 
 /// A success predicate, resolved.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

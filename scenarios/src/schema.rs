@@ -166,6 +166,20 @@ pub enum QueryForm {
     FreeSpot,
 }
 
+impl QueryForm {
+    /// The planner protocol's form.
+    pub fn to_wire(self) -> gam_core::planner_wire::QueryForm {
+        use gam_core::planner_wire::QueryForm as W;
+        match self {
+            QueryForm::Object => W::Object,
+            QueryForm::CoveringCup => W::CoveringCup,
+            QueryForm::StartPosition => W::StartPosition,
+            QueryForm::AnyRemaining => W::AnyRemaining,
+            QueryForm::FreeSpot => W::FreeSpot,
+        }
+    }
+}
+
 /// A target query of a step, for one role.
 #[derive(Debug, Clone, Deserialize, Serialize, JsonSchema)]
 #[serde(deny_unknown_fields)]

@@ -89,7 +89,7 @@ fn surface(rng: &mut ChaCha8Rng, near: &[[u8; 3]]) -> Surface {
             rgb_a: a,
             rgb_b: b,
             period_m: rng.gen_range(0.03..0.15),
-            angle_rad: rng.gen_range(0.0..3.14),
+            angle_rad: rng.gen_range(0.0..std::f64::consts::PI),
         },
         _ => Surface::Noise { rgb_a: a, rgb_b: b, scale_m: rng.gen_range(0.03..0.2), seed: rng.gen() },
     }
@@ -338,7 +338,7 @@ pub(crate) fn draw(s: &Scenario, variant: Variant, trial: u32, seed: u64) -> Res
                 .map(|(role, t)| TargetQuery {
                     role: role.clone(),
                     text: t.text.clone(),
-                    form: t.form,
+                    form: t.form.to_wire(),
                     referent: t.referent.as_ref().map(|r| r.get_ref().clone()),
                     candidates: t.candidates.iter().map(|c| c.get_ref().clone()).collect(),
                     position_m: t.position_m,

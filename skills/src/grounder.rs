@@ -169,6 +169,30 @@ fn prompted_instance(frame: &Frame, prompt: &Prompt) -> Option<u16> {
     votes.into_iter().max_by(|a, b| a.1.cmp(&b.1).then(b.0.cmp(&a.0))).map(|(id, _)| id)
 }
 
+/// A destination prompt on the bare table is a place on the table: a flat 5 cm box at the
+/// back-projected prompt pixel (so "put it here" can be grounded, as for free spots and
+/// start positions).
+fn table_spot(frame: &Frame, prompt: &Prompt) -> Option<GroundedObject> {
+    let inst = frame.instance.as_ref()?;
+    let p = *prompt.points.first()?;
+    let (c, r) = p.pixel(inst.width_px, inst.height_px)?;
+    if prompted_instance(frame, prompt).is_some() || inst.get(c, r) != instance_ids::TABLE {
+        return None;
+    }
+    let d = frame.depth.get(c, r);
+    if !d.is_finite() {
+        return None;
+    }
+    let at = frame.camera().backproject_base(p, f64::from(d));
+    Some(GroundedObject {
+        role: prompt.role.clone(),
+        label: prompt.label.clone(),
+        box_2d: Box2::new(p.x_px - 8.0, p.y_px - 8.0, p.x_px + 8.0, p.y_px + 8.0),
+        box_base: OrientedBox3::new(at.coords, Vector3::new(0.05, 0.05, 0.001), UnitQuaternion::identity()),
+        score: 1.0,
+    })
+}
+
 /// The 2D box around an instance's pixels (pixel edges), `None` when it has none.
 fn instance_box(frame: &Frame, id: u16) -> Option<Box2> {
     let inst = frame.instance.as_ref()?;
@@ -212,6 +236,12 @@ impl Grounder for SimTruthGrounder {
         let box_noise = Normal::new(0.0, self.noise.box_sigma_m.max(0.0)).ok();
         let mut objects = Vec::with_capacity(prompts.len());
         for prompt in prompts {
+            if prompt.role == "destination" {
+                if let Some(spot) = table_spot(frame, prompt) {
+                    objects.push(Some(spot));
+                    continue;
+                }
+            }
             let grounded = prompted_instance(frame, prompt).and_then(|id| {
                 let object = truth.objects.iter().find(|o| o.instance_id == id)?;
                 let box_2d = instance_box(frame, id)?;

@@ -2,6 +2,7 @@
 
 pub mod bench;
 pub mod demo;
+pub mod eval;
 pub mod serve;
 
 /// A multi-threaded tokio runtime (zenoh needs one).

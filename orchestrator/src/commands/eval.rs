@@ -1,0 +1,310 @@
+//! `gam eval`, `gam run`, `gam report`, `gam scenario`: scenarios on the embedded world
+//! and skill (or on components reached over zenoh), step-completion reports.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use gam_core::bus::{self, BusConfig};
+use gam_core::keys::KeySpace;
+use gam_core::world_client::WorldClient;
+use gam_orchestrator::episode::EpisodeLine;
+use gam_orchestrator::evaluator::Evaluator;
+use gam_orchestrator::executor::{run_episode, Components, Trace};
+use gam_orchestrator::report;
+use gam_planners::{PlannerEnv, Registry};
+use gam_scenarios::{Scenario, Variant};
+use gam_sim::server::WorldServer;
+use gam_sim::world::{World, WorldConfig};
+use gam_skills::action::SkillClient;
+
+use super::serve::SkillComponents;
+
+/// Options shared by `run` and `eval`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct RunOptions {
+    /// Planner: `oracle`, `amnesic`, or a registered name (`NAME=ARG`).
+    #[arg(long, default_value = "oracle")]
+    pub planner: String,
+    /// Evaluator: `sim` (world truth) or `operator` (a person labels each step).
+    #[arg(long, default_value = "sim")]
+    pub evaluator: String,
+    #[command(flatten)]
+    pub skill: SkillComponents,
+    /// Use a world and skill already serving (connect with --connect) instead of the embedded ones.
+    #[arg(long)]
+    pub external: bool,
+    /// Endpoints of external components.
+    #[arg(long = "connect", value_name = "ENDPOINT")]
+    pub connect: Vec<String>,
+    #[arg(long, default_value = "gam/panda")]
+    pub namespace: String,
+}
+
+#[derive(Debug, clap::Args)]
+pub struct EvalArgs {
+    /// Scenario files or directories; the four paper scenarios when none.
+    pub scenarios: Vec<PathBuf>,
+    #[command(flatten)]
+    pub run: RunOptions,
+    /// ID trials per task (the scenario's count when absent).
+    #[arg(long)]
+    pub trials_id: Option<u32>,
+    /// OOD trials per task (the scenario's count when absent).
+    #[arg(long)]
+    pub trials_ood: Option<u32>,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Run directory: episodes.jsonl, report.{json,md,csv}, episodes/<id>/.
+    #[arg(long, default_value = "runs/eval")]
+    pub out: PathBuf,
+}
+
+#[derive(Debug, clap::Args)]
+pub struct RunArgs {
+    /// A scenario file, or the name of a built-in scenario (sort_into_bowls, clear_the_table, uncover_rgb, restore_layout).
+    pub scenario: String,
+    #[command(flatten)]
+    pub run: RunOptions,
+    #[arg(long, default_value = "id", value_parser = parse_variant)]
+    pub variant: Variant,
+    #[arg(long, default_value_t = 0)]
+    pub trial: u32,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    #[arg(long, default_value = "runs/run")]
+    pub out: PathBuf,
+}
+
+#[derive(Debug, clap::Args)]
+pub struct ReportArgs {
+    /// Run directories (each with episodes.jsonl).
+    #[arg(required = true)]
+    pub dirs: Vec<PathBuf>,
+}
+
+fn parse_variant(s: &str) -> Result<Variant, String> {
+    match s {
+        "id" => Ok(Variant::Id),
+        "ood" => Ok(Variant::Ood),
+        other => Err(format!("unknown variant `{other}` (id, ood)")),
+    }
+}
+
+/// Loads scenarios, or the built-in four; any error stops before anything runs.
+pub fn load_scenarios(paths: &[PathBuf]) -> Result<Vec<Scenario>> {
+    if paths.is_empty() {
+        return gam_scenarios::builtin().map_err(|e| anyhow::anyhow!("{e}"));
+    }
+    let mut out = Vec::new();
+    for p in paths {
+        out.extend(gam_scenarios::load_path(p).map_err(|e| anyhow::anyhow!("{e}"))?);
+    }
+    Ok(out)
+}
+
+struct Hosted {
+    _world: Option<WorldServer>,
+    _skill: Option<(gam_skills::action::SkillServer, gam_skills::gam::TrackerService)>,
+    session: zenoh::Session,
+}
+
+async fn components(opts: &RunOptions) -> Result<(Components, Hosted)> {
+    let keys = KeySpace::new(&opts.namespace)?;
+    let (session, world_server, skill_server) = if opts.external {
+        let cfg = BusConfig { connect: opts.connect.clone(), ..BusConfig::default() };
+        (bus::open(&cfg).await?, None, None)
+    } else {
+        let session = bus::open(&BusConfig::default()).await?;
+        let world = WorldServer::start(&session, World::new(WorldConfig::panda()?), keys.clone()).await?;
+        let skill = super::serve::start_gam_skill(&session, &keys, &opts.skill).await?;
+        (session, Some(world), Some(skill))
+    };
+    let world = WorldClient::new(session.clone(), keys.clone(), "front");
+    world.wait_alive(std::time::Duration::from_secs(30)).await.context("the world is not alive")?;
+    let skill = SkillClient::new(session.clone(), keys, "gam");
+    skill.wait_alive(std::time::Duration::from_secs(30)).await.context("the skill is not alive")?;
+    let planner = Registry::default().build(&opts.planner, &PlannerEnv { world: world.clone() })?;
+    let evaluator = Evaluator::by_name(&opts.evaluator).map_err(|e| anyhow::anyhow!(e))?;
+    Ok((
+        Components {
+            world,
+            skill,
+            tracker: opts.skill.tracker.clone(),
+            planner,
+            evaluator,
+            grounder_name: opts.skill.grounder.clone(),
+            robot: gam_core::robot::RobotModel::panda()?,
+            control_period_s: 0.1,
+        },
+        Hosted { _world: world_server, _skill: skill_server, session },
+    ))
+}
+
+struct Printer;
+
+impl Trace for Printer {
+    #[allow(clippy::print_stdout)]
+    fn line(&mut self, text: &str) {
+        println!("  {text}");
+    }
+}
+
+struct Quiet(indicatif::ProgressBar);
+
+impl Trace for Quiet {
+    fn line(&mut self, text: &str) {
+        tracing::debug!("{text}");
+        let _ = &self.0;
+    }
+}
+
+fn episode_dir(line: &EpisodeLine) -> String {
+    format!("episodes/{}_{}_{:03}", line.task, line.variant.as_str(), line.trial)
+}
+
+#[allow(clippy::print_stdout)]
+pub fn eval(args: EvalArgs) -> Result<()> {
+    let scenarios = load_scenarios(&args.scenarios)?;
+    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    let jsonl = args.out.join("episodes.jsonl");
+    let mut file = std::fs::File::create(&jsonl).with_context(|| format!("creating {}", jsonl.display()))?;
+    let plan: Vec<(usize, Variant, u32)> = scenarios
+        .iter()
+        .enumerate()
+        .flat_map(|(i, s)| {
+            let n_id = args.trials_id.unwrap_or(s.trials(Variant::Id));
+            let n_ood = args.trials_ood.unwrap_or(s.trials(Variant::Ood));
+            (0..n_id).map(move |t| (i, Variant::Id, t)).chain((0..n_ood).map(move |t| (i, Variant::Ood, t)))
+        })
+        .collect();
+    let started = Instant::now();
+    let out = args.out.clone();
+    let lines = super::runtime()?.block_on(async {
+        let (mut c, hosted) = components(&args.run).await?;
+        let bar = indicatif::ProgressBar::new(plan.len() as u64);
+        bar.set_style(
+            indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} episodes, {elapsed} [{msg}]")
+                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+        );
+        let mut lines = Vec::new();
+        for (i, variant, t) in &plan {
+            let s = &scenarios[*i];
+            bar.set_message(format!("{} {} {}", s.name(), variant.as_str(), t));
+            let seed = s.trial_seed(args.seed, *variant, *t);
+            let trial = s.trial(*variant, *t, seed).map_err(|e| anyhow::anyhow!("{e}"))?;
+            let mut trace = Quiet(bar.clone());
+            let mut run = run_episode(&trial, &mut c, &mut trace).await?;
+            let rel = episode_dir(&run.line);
+            run.memory.save(&out.join(&rel)).with_context(|| format!("saving {rel}"))?;
+            run.line.record = Some(rel);
+            let json = serde_json::to_string(&run.line)?;
+            writeln!(file, "{json}")?;
+            file.flush()?;
+            lines.push(run.line);
+            bar.inc(1);
+        }
+        bar.finish_and_clear();
+        hosted.session.close().await.map_err(|e| anyhow::anyhow!("{e}"))?;
+        anyhow::Ok(lines)
+    })?;
+    let wall_s = started.elapsed().as_secs_f64();
+    let meta = report::RunMeta {
+        planner: args.run.planner.clone(),
+        grounder: args.run.skill.grounder.clone(),
+        tracker: args.run.skill.tracker.clone(),
+        seed: args.seed,
+    };
+    let order: Vec<String> = scenarios.iter().map(|s| s.name().to_owned()).collect();
+    let rep = report::build_with_task_order(&lines, &meta, &order);
+    report::write_all(&rep, &args.out)?;
+    println!("{}", report::render_markdown(&rep));
+    println!(
+        "eval: {} episodes in {wall_s:.1} s wall, {:.2} episodes/s; results in {}",
+        lines.len(),
+        lines.len() as f64 / wall_s.max(1e-9),
+        args.out.display()
+    );
+    Ok(())
+}
+
+#[allow(clippy::print_stdout)]
+pub fn run(args: RunArgs) -> Result<()> {
+    let scenario = if Path::new(&args.scenario).exists() {
+        gam_scenarios::load_file(Path::new(&args.scenario)).map_err(|e| anyhow::anyhow!("{e}"))?
+    } else {
+        let all = gam_scenarios::builtin().map_err(|e| anyhow::anyhow!("{e}"))?;
+        let names: Vec<String> = all.iter().map(|s| s.name().to_owned()).collect();
+        all.into_iter().find(|s| s.name() == args.scenario).with_context(|| {
+            format!("no scenario file or built-in scenario `{}` (built-in: {})", args.scenario, names.join(", "))
+        })?
+    };
+    let seed = scenario.trial_seed(args.seed, args.variant, args.trial);
+    let trial = scenario.trial(args.variant, args.trial, seed).map_err(|e| anyhow::anyhow!("{e}"))?;
+    println!(
+        "{} ({} trial {}, seed {seed}): {}",
+        scenario.name(),
+        args.variant.as_str(),
+        args.trial,
+        trial.instruction
+    );
+    std::fs::create_dir_all(&args.out)?;
+    super::runtime()?.block_on(async {
+        let (mut c, hosted) = components(&args.run).await?;
+        let mut run = run_episode(&trial, &mut c, &mut Printer).await?;
+        let rel = episode_dir(&run.line);
+        run.memory.save(&args.out.join(&rel))?;
+        run.line.record = Some(rel.clone());
+        let done = run.line.steps.iter().filter(|s| s.completed).count();
+        println!("{done}/{} steps completed; episode record in {}", run.line.steps.len(), args.out.join(rel).display());
+        std::fs::write(args.out.join("episode.json"), serde_json::to_string_pretty(&run.line)? + "\n")?;
+        hosted.session.close().await.map_err(|e| anyhow::anyhow!("{e}"))?;
+        anyhow::Ok(())
+    })
+}
+
+#[allow(clippy::print_stdout)]
+pub fn report_cmd(args: ReportArgs) -> Result<()> {
+    let mut runs = Vec::new();
+    for dir in &args.dirs {
+        let lines = report::read_episodes(&dir.join("episodes.jsonl"))?;
+        let rep = report::build(&lines, &report::RunMeta::default());
+        report::write_all(&rep, dir)?;
+        let label =
+            dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| dir.display().to_string());
+        runs.push((label, rep));
+    }
+    if runs.len() == 1 {
+        println!("{}", report::render_markdown(&runs[0].1));
+    } else {
+        println!("{}", report::render_side_by_side(&runs));
+    }
+    Ok(())
+}
+
+#[derive(Debug, clap::Subcommand)]
+pub enum ScenarioCmd {
+    /// Print the JSON schema of scenario files.
+    Schema,
+    /// Validate scenario files.
+    Check { files: Vec<PathBuf> },
+}
+
+#[allow(clippy::print_stdout)]
+pub fn scenario(cmd: ScenarioCmd) -> Result<()> {
+    match cmd {
+        ScenarioCmd::Schema => println!("{}", gam_scenarios::json_schema()),
+        ScenarioCmd::Check { files } => {
+            let all = load_scenarios(&files)?;
+            for s in all {
+                println!(
+                    "{}: ok ({} steps per trial)",
+                    s.source,
+                    s.trial(Variant::Id, 0, 0).map(|t| t.steps_total()).unwrap_or(0)
+                );
+            }
+        }
+    }
+    Ok(())
+}

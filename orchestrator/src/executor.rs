@@ -1,0 +1,392 @@
+//! The task-graph executor: one episode of a trial, as data flows in DESIGN.md §3.
+//!
+//! Reset, start keyframe, scripted events, then for each step whose dependencies are met:
+//! observe, ask the planner (with the context frames the step asks memory for),
+//! reinitialise the skill's tracker with the selected points over zenoh, send the skill
+//! goal and follow its feedback, score the step with the evaluator, record a keyframe.
+//! It talks to the world, the skill and the tracker only over zenoh.
+
+use std::time::{Duration, Instant};
+
+use gam_core::bus;
+use gam_core::planner_wire::{ObjectDescription, SelectAnswer};
+use gam_core::skill_wire::{
+    FailureCause, FrameRef, LabelledPoint, Outcome, SkillGoal, SkillLimits, SkillTarget, TrackerAck, TrackerReinit,
+};
+use gam_core::wire::PROTOCOL_VERSION;
+use gam_core::world_client::WorldClient;
+use gam_memory::{Entry, EpisodeMemory};
+use gam_planners::{ContextFrame, Planner, SelectRequest};
+use gam_scenarios::{Context, EventTime, OnFailure, Step, Trial};
+use gam_skills::action::{GoalEvent, SkillClient, SkillError};
+
+use crate::episode::{EpisodeLine, StepCause, StepLine, EPISODE_LINE_VERSION};
+use crate::evaluator::Evaluator;
+
+/// The components an episode runs with.
+pub struct Components {
+    pub world: WorldClient,
+    pub skill: SkillClient,
+    /// The tracker the skill uses (its reinit key).
+    pub tracker: String,
+    pub planner: Box<dyn Planner>,
+    pub evaluator: Evaluator,
+    /// Names for the episode line.
+    pub grounder_name: String,
+    /// The robot model, for the observation pose between steps.
+    pub robot: gam_core::robot::RobotModel,
+    /// The world's control period.
+    pub control_period_s: f64,
+}
+
+impl std::fmt::Debug for Components {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Components").field("planner", &self.planner.name()).field("tracker", &self.tracker).finish()
+    }
+}
+
+/// A component failed in a way that ends the episode.
+#[derive(Debug, thiserror::Error)]
+pub enum EpisodeError {
+    #[error("world: {0}")]
+    World(#[from] bus::BusError),
+    #[error("evaluator: {0}")]
+    Evaluator(String),
+}
+
+/// What one episode produced.
+#[derive(Debug)]
+pub struct EpisodeRun {
+    pub line: EpisodeLine,
+    pub memory: EpisodeMemory,
+}
+
+/// Human-readable trace lines (for `gam run`).
+pub trait Trace: Send {
+    fn line(&mut self, text: &str);
+}
+
+/// Discards the trace.
+#[derive(Debug)]
+pub struct NoTrace;
+
+impl Trace for NoTrace {
+    fn line(&mut self, _text: &str) {}
+}
+
+fn cause_of(f: FailureCause) -> StepCause {
+    match f {
+        FailureCause::TargetNotGrounded => StepCause::TargetNotGrounded,
+        FailureCause::Unreachable => StepCause::Unreachable,
+        FailureCause::GraspMissed => StepCause::GraspMissed,
+        FailureCause::Dropped => StepCause::Dropped,
+        FailureCause::Timeout => StepCause::Timeout,
+        FailureCause::Cancelled | FailureCause::Internal => StepCause::Internal,
+    }
+}
+
+async fn apply_events(
+    c: &Components,
+    trial: &Trial,
+    when: &EventTime,
+    memory: &mut EpisodeMemory,
+    at: &str,
+) -> Result<(), EpisodeError> {
+    for e in trial.events.iter().filter(|e| &e.when == when) {
+        c.evaluator.perform(&c.world, &e.event).await.map_err(EpisodeError::Evaluator)?;
+        memory.record(Entry::Event { event: e.event.clone(), at: at.into() });
+    }
+    Ok(())
+}
+
+/// Runs one episode of `trial`.
+pub async fn run_episode(trial: &Trial, c: &mut Components, trace: &mut dyn Trace) -> Result<EpisodeRun, EpisodeError> {
+    let episode_id = format!("{}_{}_{:03}", trial.task, trial.variant.as_str(), trial.trial);
+    let mut memory = EpisodeMemory::new(&episode_id, gam_memory::MemoryConfig::default());
+    let reset = c.world.reset(&trial.scene, trial.seed).await?;
+    memory.observe_state(&reset.state);
+    let with_instance = c.planner.needs_instance_ids();
+    let frame = c.world.frame(with_instance).await?;
+    memory.add_keyframe("start", None, frame, reset.state.clone());
+    c.evaluator.begin_episode(&c.world).await.map_err(EpisodeError::Evaluator)?;
+    if let Err(e) = c.planner.begin_episode().await {
+        trace.line(&format!("planner: {e}"));
+    }
+    apply_events(c, trial, &EventTime::AfterStart, &mut memory, "start").await?;
+    let objects: Vec<ObjectDescription> = trial
+        .objects
+        .iter()
+        .map(|o| ObjectDescription { id: o.id.clone(), kind: o.kind, color: o.color.clone(), size_m: o.size_m })
+        .collect();
+    let mut lines: Vec<StepLine> = Vec::new();
+    let mut done_steps: Vec<(String, bool)> = Vec::new();
+    let mut aborted = false;
+    for step in &trial.steps {
+        let deps_ok = step.depends_on.iter().all(|d| done_steps.iter().any(|(id, ok)| id == d && *ok));
+        if aborted || !deps_ok {
+            for k in 0..step.scored_count() {
+                lines.push(StepLine {
+                    id: scored_id(step, k),
+                    completed: false,
+                    cause: Some(StepCause::Skipped),
+                    attempts: 0,
+                });
+            }
+            trace.line(&format!(
+                "step {}: skipped ({})",
+                step.id,
+                if aborted { "episode aborted" } else { "a dependency failed" }
+            ));
+            done_steps.push((step.id.clone(), false));
+            continue;
+        }
+        apply_events(c, trial, &EventTime::BeforeStep(step.id.clone()), &mut memory, &format!("before:{}", step.id))
+            .await?;
+        let mut all_ok = true;
+        let mut planner_said_none = false;
+        for k in 0..step.scored_count() {
+            let id = scored_id(step, k);
+            let (completed, cause, attempts) = if planner_said_none {
+                // "Until none": later iterations are scored by the truth alone.
+                let ok = c.evaluator.score(&c.world, trial, step, k).await.map_err(EpisodeError::Evaluator)?;
+                (ok.0, ok.1.or(Some(StepCause::PlannerNone)), 0)
+            } else {
+                let r = run_step(trial, step, &id, k, c, &mut memory, &objects, trace).await?;
+                if r.1 == Some(StepCause::PlannerNone) && step.repeat_max.is_some() {
+                    planner_said_none = true;
+                }
+                r
+            };
+            let completed = completed && cause.is_none();
+            trace.line(&format!(
+                "step {id}: {}{}",
+                if completed { "completed" } else { "not completed" },
+                cause.map(|c| format!(" ({})", c.as_str())).unwrap_or_default()
+            ));
+            memory.record(Entry::StepOutcome {
+                step: id.clone(),
+                completed,
+                cause: cause.map(|c| c.as_str().to_owned()),
+                attempts,
+            });
+            let state = c.world.state().await?;
+            let frame = c.world.frame(with_instance).await?;
+            memory.add_keyframe(&gam_memory::labels::step_end(&id), Some(&step.id), frame, state);
+            all_ok &= completed;
+            lines.push(StepLine {
+                id,
+                completed,
+                cause: if completed { None } else { cause.or(Some(StepCause::NotAchieved)) },
+                attempts,
+            });
+            if cause == Some(StepCause::Lost) {
+                aborted = true;
+            }
+        }
+        if !all_ok && step.on_failure == OnFailure::Abort {
+            aborted = true;
+        }
+        done_steps.push((step.id.clone(), all_ok));
+    }
+    let sim_time_s = c.world.state().await.map(|s| s.stamp_s).unwrap_or(0.0);
+    Ok(EpisodeRun {
+        line: EpisodeLine {
+            v: EPISODE_LINE_VERSION,
+            task: trial.task.clone(),
+            variant: match trial.variant {
+                gam_scenarios::Variant::Id => crate::episode::Variant::Id,
+                gam_scenarios::Variant::Ood => crate::episode::Variant::Ood,
+            },
+            trial: trial.trial,
+            seed: trial.seed,
+            planner: c.planner.name(),
+            grounder: c.grounder_name.clone(),
+            tracker: c.tracker.clone(),
+            steps: lines,
+            sim_time_s,
+            record: None,
+        },
+        memory,
+    })
+}
+
+/// Moves the arm to the observation pose (the Panda's ready pose, gripper open) so that
+/// it does not hide the table from the camera when the planner looks, as a robot
+/// retreats before a new selection. Joint-space path at half the velocity limits.
+async fn observe_pose(c: &Components) -> Result<(), EpisodeError> {
+    let state = c.world.state().await?;
+    let robot = &c.robot;
+    let target = gam_core::robot::PANDA_READY_Q;
+    let far = state.q_rad.iter().zip(&target).any(|(a, b)| (a - b).abs() > 1e-3);
+    if !far && state.gripper_width_m >= robot.max_gripper_width_m() - 1e-3 {
+        return Ok(());
+    }
+    let open = robot.max_gripper_width_m();
+    let period = c.control_period_s;
+    let path = robot.joint_path(&state.q_rad, &target, period, 0.5);
+    let targets: Vec<gam_core::wire::ActionTarget> =
+        path.into_iter().map(|q| gam_core::wire::ActionTarget { q_rad: q, gripper_width_m: open }).collect();
+    for chunk in targets.chunks(16) {
+        c.world.execute(chunk).await?;
+    }
+    Ok(())
+}
+
+fn scored_id(step: &Step, k: u32) -> String {
+    match step.repeat_max {
+        Some(_) => format!("{}#{}", step.id, k + 1),
+        None => step.id.clone(),
+    }
+}
+
+/// One scored step: select, reinit, skill (with retries), evaluate.
+#[allow(clippy::too_many_arguments)]
+async fn run_step(
+    trial: &Trial,
+    step: &Step,
+    id: &str,
+    iteration: u32,
+    c: &mut Components,
+    memory: &mut EpisodeMemory,
+    objects: &[ObjectDescription],
+    trace: &mut dyn Trace,
+) -> Result<(bool, Option<StepCause>, u32), EpisodeError> {
+    let mut attempts = 0;
+    let mut last_cause = None;
+    while attempts < step.attempts {
+        attempts += 1;
+        observe_pose(c).await?;
+        let frame = c.world.frame(c.planner.needs_instance_ids()).await?;
+        let context: Vec<gam_memory::Keyframe> = match step.context {
+            Context::None => Vec::new(),
+            Context::FirstKeyframe => memory.first_keyframe().into_iter().cloned().collect(),
+            Context::Recent => memory.last_keyframes(3).into_iter().cloned().collect(),
+        };
+        let request = SelectRequest {
+            step: id,
+            instruction: &trial.instruction,
+            queries: &step.targets,
+            frame: &frame,
+            context: context
+                .iter()
+                .map(|k| ContextFrame { label: &k.label, stamp_s: k.stamp_s, frame: &k.frame })
+                .collect(),
+            objects,
+        };
+        let request_json = serde_json::json!({
+            "queries": step.targets,
+            "frame_seq": frame.header.seq,
+            "context": context.iter().map(|k| serde_json::json!({"keyframe": k.index, "label": k.label})).collect::<Vec<_>>(),
+        });
+        memory.record(Entry::PlannerRequest { step: id.into(), request: request_json });
+        let t = Instant::now();
+        let answer: SelectAnswer = match c.planner.select(&request).await {
+            Ok(a) => a,
+            Err(e) => {
+                memory.note(format!("planner failed on {id}: {e}"));
+                last_cause = Some(StepCause::PlannerFailed);
+                continue;
+            }
+        };
+        memory.record(Entry::PlannerAnswer {
+            step: id.into(),
+            answer: serde_json::to_value(&answer).unwrap_or_default(),
+            latency_ms: t.elapsed().as_secs_f64() * 1e3,
+        });
+        trace.line(&format!("step {id}: planner {}: {}", c.planner.name(), answer.raw));
+        if answer.selections.iter().any(|s| s.none || s.points.is_empty()) {
+            return Ok((false, Some(StepCause::PlannerNone), attempts));
+        }
+        // Reinitialise the skill's tracker with the selected points.
+        let points: Vec<LabelledPoint> = answer
+            .selections
+            .iter()
+            .flat_map(|s| s.points.iter().map(|p| LabelledPoint::new(s.role.clone(), p.x_px, p.y_px)))
+            .collect();
+        let reinit = TrackerReinit {
+            v: PROTOCOL_VERSION,
+            frame: FrameRef { camera: frame.header.camera.clone(), seq: Some(frame.header.seq) },
+            points: points.clone(),
+        };
+        let key = c.world.keys().tracker_reinit(&c.tracker);
+        match bus::query_json::<_, TrackerAck>(c.world.session(), &key, &reinit, Duration::from_secs(10)).await {
+            Ok(ack) => memory.record(Entry::TrackerReinit {
+                step: id.into(),
+                tracker: ack.tracker,
+                points,
+                frame_seq: ack.frame_seq,
+            }),
+            Err(e) => {
+                memory.note(format!("tracker reinit failed on {id}: {e}"));
+                return Ok((
+                    false,
+                    Some(if matches!(e, bus::BusError::NoReply { .. }) {
+                        StepCause::Lost
+                    } else {
+                        StepCause::Internal
+                    }),
+                    attempts,
+                ));
+            }
+        }
+        let goal = SkillGoal {
+            v: PROTOCOL_VERSION,
+            goal_id: format!("{}-{id}-{attempts}", memory.episode_id()),
+            operation: step.operation.clone(),
+            targets: answer
+                .selections
+                .iter()
+                .map(|s| SkillTarget {
+                    role: s.role.clone(),
+                    label: step.targets.iter().find(|q| q.role == s.role).map(|q| q.text.clone()).unwrap_or_default(),
+                    frame: FrameRef { camera: frame.header.camera.clone(), seq: Some(frame.header.seq) },
+                    points: s.points.clone(),
+                    box_2d: None,
+                })
+                .collect(),
+            limits: SkillLimits { max_chunks: 60, max_duration_s: step.time_limit_s },
+            preempt: false,
+        };
+        memory.record(Entry::SkillGoal { step: id.into(), goal: goal.clone() });
+        let result = match c.skill.send(&goal).await {
+            Ok(mut handle) => loop {
+                match handle.next().await {
+                    Ok(GoalEvent::Feedback(f)) => {
+                        memory.observe_state(&f.state);
+                        memory.record(Entry::SkillFeedback { step: id.into(), feedback: f });
+                    }
+                    Ok(GoalEvent::Result(r)) => break Ok(r),
+                    Err(e) => break Err(e),
+                }
+            },
+            Err(e) => Err(e),
+        };
+        let result = match result {
+            Ok(r) => r,
+            Err(SkillError::Lost { .. }) => return Ok((false, Some(StepCause::Lost), attempts)),
+            Err(e) => {
+                memory.note(format!("skill goal failed on {id}: {e}"));
+                last_cause = Some(StepCause::Internal);
+                continue;
+            }
+        };
+        memory.record(Entry::SkillResult { step: id.into(), result: result.clone() });
+        trace.line(&format!(
+            "step {id}: skill {:?}{} after {} chunks",
+            result.outcome,
+            result.cause.map(|c| format!(" ({})", c.as_str())).unwrap_or_default(),
+            result.chunks
+        ));
+        let (ok, eval_cause) =
+            c.evaluator.score(&c.world, trial, step, iteration).await.map_err(EpisodeError::Evaluator)?;
+        if ok {
+            return Ok((true, None, attempts));
+        }
+        last_cause = Some(match (result.outcome, result.cause) {
+            (Outcome::Succeeded, _) => eval_cause.unwrap_or(StepCause::NotAchieved),
+            (_, Some(f)) => cause_of(f),
+            _ => StepCause::Internal,
+        });
+    }
+    Ok((false, last_cause, attempts))
+}

@@ -1,0 +1,275 @@
+//! gam-planners: the [`Planner`] trait the orchestrator asks at every sub-task
+//! transition, the [`Registry`] that maps a name on the command line to an
+//! implementation (users add their own), and the built-in planners:
+//!
+//! - `oracle`: answers from the world's truth queryable: it points at the visible part of
+//!   the target in the current frame and answers memory queries from the poses it saw at
+//!   the start of the episode. It exists to measure the rest of the pipeline with perfect
+//!   selection; it needs a simulator.
+//! - `amnesic`: the oracle without memory: it answers memory queries from what it sees
+//!   now, as a planner that ignores the episode history would. Memory tasks expose it.
+
+use std::collections::BTreeMap;
+
+use async_trait::async_trait;
+use gam_core::planner_wire::{ObjectDescription, QueryForm, SelectAnswer, Selection, TargetQuery};
+use gam_core::wire::{Frame, ObjectKind, ObjectTruth};
+use gam_core::world_client::WorldClient;
+use gam_core::PixelPoint;
+
+/// A frame the planner gets from episode memory.
+#[derive(Debug, Clone, Copy)]
+pub struct ContextFrame<'a> {
+    /// What the frame is ("start", "step:red_block:end").
+    pub label: &'a str,
+    /// When it was taken (simulated or robot time).
+    pub stamp_s: f64,
+    pub frame: &'a Frame,
+}
+
+/// One selection request: a step's target queries on the current frame, with the context
+/// frames the step asks memory for.
+#[derive(Debug, Clone)]
+pub struct SelectRequest<'a> {
+    pub step: &'a str,
+    pub instruction: &'a str,
+    pub queries: &'a [TargetQuery],
+    pub frame: &'a Frame,
+    pub context: Vec<ContextFrame<'a>>,
+    pub objects: &'a [ObjectDescription],
+}
+
+/// What went wrong selecting.
+#[derive(Debug, thiserror::Error)]
+pub enum PlannerError {
+    #[error("planner `{planner}`: {message}")]
+    Failed { planner: String, message: String },
+    #[error("unknown planner `{name}` (known: {known})")]
+    Unknown { name: String, known: String },
+}
+
+/// A target selector.
+#[async_trait]
+pub trait Planner: Send {
+    fn name(&self) -> String;
+    /// Whether the frames it gets must carry instance ids (simulator-only planners).
+    fn needs_instance_ids(&self) -> bool {
+        false
+    }
+    /// Called once after the episode's start keyframe, before any event.
+    async fn begin_episode(&mut self) -> Result<(), PlannerError> {
+        Ok(())
+    }
+    async fn select(&mut self, request: &SelectRequest<'_>) -> Result<SelectAnswer, PlannerError>;
+}
+
+/// What planner constructors may use.
+#[derive(Debug, Clone)]
+pub struct PlannerEnv {
+    /// The world (robot) client; its `sim/truth` is there only in simulation.
+    pub world: WorldClient,
+}
+
+type Maker = Box<dyn Fn(&PlannerEnv, Option<&str>) -> Result<Box<dyn Planner>, PlannerError> + Send + Sync>;
+
+/// Maps `--planner NAME[=ARG]` to planners.
+pub struct Registry {
+    makers: BTreeMap<String, Maker>,
+}
+
+impl std::fmt::Debug for Registry {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Registry").field("planners", &self.makers.keys().collect::<Vec<_>>()).finish()
+    }
+}
+
+impl Default for Registry {
+    /// The built-in planners.
+    fn default() -> Self {
+        let mut r = Self { makers: BTreeMap::new() };
+        r.register("oracle", |env, _| Ok(Box::new(OraclePlanner::new(env.world.clone(), true))));
+        r.register("amnesic", |env, _| Ok(Box::new(OraclePlanner::new(env.world.clone(), false))));
+        r
+    }
+}
+
+impl Registry {
+    /// Adds (or replaces) a planner under `name`; the maker gets the text after `=`.
+    pub fn register(
+        &mut self,
+        name: &str,
+        maker: impl Fn(&PlannerEnv, Option<&str>) -> Result<Box<dyn Planner>, PlannerError> + Send + Sync + 'static,
+    ) {
+        self.makers.insert(name.to_owned(), Box::new(maker));
+    }
+
+    pub fn names(&self) -> Vec<String> {
+        self.makers.keys().cloned().collect()
+    }
+
+    /// Builds the planner for `spec` (`oracle`, `molmo2=http://...`).
+    pub fn build(&self, spec: &str, env: &PlannerEnv) -> Result<Box<dyn Planner>, PlannerError> {
+        let (name, arg) = match spec.split_once('=') {
+            Some((n, a)) => (n, Some(a)),
+            None => (spec, None),
+        };
+        match self.makers.get(name) {
+            Some(make) => make(env, arg),
+            None => Err(PlannerError::Unknown { name: name.into(), known: self.names().join(", ") }),
+        }
+    }
+}
+
+/// The visible pixel of an instance nearest to its mask's centroid.
+pub fn visible_point(frame: &Frame, instance_id: u16) -> Option<PixelPoint> {
+    let inst = frame.instance.as_ref()?;
+    let w = inst.width_px as usize;
+    let (mut sx, mut sy, mut n) = (0.0, 0.0, 0usize);
+    for (i, &id) in inst.data.iter().enumerate() {
+        if id == instance_id {
+            sx += (i % w) as f64;
+            sy += (i / w) as f64;
+            n += 1;
+        }
+    }
+    if n == 0 {
+        return None;
+    }
+    let (cx, cy) = (sx / n as f64, sy / n as f64);
+    let mut best: Option<(f64, usize)> = None;
+    for (i, &id) in inst.data.iter().enumerate() {
+        if id == instance_id {
+            let d = ((i % w) as f64 - cx).hypot((i / w) as f64 - cy);
+            if best.is_none_or(|b| d < b.0) {
+                best = Some((d, i));
+            }
+        }
+    }
+    best.map(|(_, i)| PixelPoint::new((i % w) as f64, (i / w) as f64))
+}
+
+/// Selects from simulator truth (see the crate docs).
+#[derive(Debug)]
+pub struct OraclePlanner {
+    world: WorldClient,
+    remembers: bool,
+    start: Vec<ObjectTruth>,
+}
+
+impl OraclePlanner {
+    /// With `remembers` false it forgets the start of the episode (the `amnesic` planner).
+    pub fn new(world: WorldClient, remembers: bool) -> Self {
+        Self { world, remembers, start: Vec::new() }
+    }
+
+    fn err(&self, message: impl Into<String>) -> PlannerError {
+        PlannerError::Failed { planner: self.name(), message: message.into() }
+    }
+}
+
+/// Whether the object rests in a container, directly or on something that does.
+fn in_container(all: &[ObjectTruth], o: &ObjectTruth) -> bool {
+    let mut cur = o.resting_on.clone();
+    for _ in 0..all.len() {
+        let Some(id) = cur else { return false };
+        let Some(s) = all.iter().find(|x| x.id == id) else { return false };
+        if s.kind.is_container() {
+            return true;
+        }
+        cur = s.resting_on.clone();
+    }
+    false
+}
+
+fn xy(o: &ObjectTruth) -> [f64; 2] {
+    [o.pose.translation_m[0], o.pose.translation_m[1]]
+}
+
+fn project_xy(frame: &Frame, p: [f64; 2]) -> Option<PixelPoint> {
+    let (px, _) = frame.camera().project_base(&gam_core::nalgebra::Point3::new(p[0], p[1], 0.0))?;
+    px.is_inside(frame.rgb.width_px, frame.rgb.height_px).then_some(px)
+}
+
+#[async_trait]
+impl Planner for OraclePlanner {
+    fn name(&self) -> String {
+        if self.remembers {
+            "oracle".into()
+        } else {
+            "amnesic".into()
+        }
+    }
+
+    fn needs_instance_ids(&self) -> bool {
+        true
+    }
+
+    async fn begin_episode(&mut self) -> Result<(), PlannerError> {
+        let truth = self.world.truth(&[]).await.map_err(|e| self.err(format!("the world's truth: {e}")))?;
+        self.start = truth.objects;
+        Ok(())
+    }
+
+    async fn select(&mut self, request: &SelectRequest<'_>) -> Result<SelectAnswer, PlannerError> {
+        if request.frame.instance.is_none() {
+            return Err(self.err("the frame has no instance ids"));
+        }
+        let now = self.world.truth(&[]).await.map_err(|e| self.err(format!("the world's truth: {e}")))?.objects;
+        let find = |list: &[ObjectTruth], id: &str| list.iter().find(|o| o.id == id).cloned();
+        let mut selections = Vec::new();
+        let mut raw = Vec::new();
+        for q in request.queries {
+            let referent = || q.referent.clone().ok_or_else(|| self.err(format!("query `{}` has no referent", q.text)));
+            let point = match q.form {
+                QueryForm::Object => find(&now, &referent()?).and_then(|o| visible_point(request.frame, o.instance_id)),
+                QueryForm::CoveringCup => {
+                    let block = referent()?;
+                    // Where the block was (memory), or where it is now (no memory: the
+                    // planner can only see the cups, and picks the first one).
+                    let at = if self.remembers { find(&self.start, &block).map(|o| xy(&o)) } else { None };
+                    let cups: Vec<&ObjectTruth> = now.iter().filter(|o| o.kind == ObjectKind::Cup && !o.held).collect();
+                    let cup = match at {
+                        Some(p) => cups
+                            .iter()
+                            .filter(|c| (xy(c)[0] - p[0]).hypot(xy(c)[1] - p[1]) < 0.5 * c.size_m[0])
+                            .min_by(|a, b| {
+                                let da = (xy(a)[0] - p[0]).hypot(xy(a)[1] - p[1]);
+                                let db = (xy(b)[0] - p[0]).hypot(xy(b)[1] - p[1]);
+                                da.total_cmp(&db)
+                            })
+                            .copied(),
+                        None => cups
+                            .iter()
+                            .filter(|c| visible_point(request.frame, c.instance_id).is_some())
+                            .min_by(|a, b| a.id.cmp(&b.id))
+                            .copied(),
+                    };
+                    cup.and_then(|c| visible_point(request.frame, c.instance_id))
+                }
+                QueryForm::StartPosition => {
+                    let id = referent()?;
+                    let source = if self.remembers { &self.start } else { &now };
+                    find(source, &id).and_then(|o| project_xy(request.frame, xy(&o)))
+                }
+                QueryForm::AnyRemaining => q
+                    .candidates
+                    .iter()
+                    .filter_map(|id| find(&now, id))
+                    .filter(|o| !o.held && !in_container(&now, o))
+                    .find_map(|o| visible_point(request.frame, o.instance_id)),
+                QueryForm::FreeSpot => q.position_m.and_then(|p| project_xy(request.frame, p)),
+            };
+            match point {
+                Some(p) => {
+                    raw.push(format!("{}: ({:.0}, {:.0})", q.role, p.x_px, p.y_px));
+                    selections.push(Selection { role: q.role.clone(), points: vec![p], none: false });
+                }
+                None => {
+                    raw.push(format!("{}: none", q.role));
+                    selections.push(Selection { role: q.role.clone(), points: Vec::new(), none: true });
+                }
+            }
+        }
+        Ok(SelectAnswer { selections, raw: raw.join("; ") })
+    }
+}
