@@ -109,7 +109,7 @@ pub async fn run_episode(trial: &Trial, c: &mut Components, trace: &mut dyn Trac
     let frame = c.world.frame(with_instance).await?;
     memory.add_keyframe("start", None, frame, reset.state.clone());
     c.evaluator.begin_episode(&c.world).await.map_err(EpisodeError::Evaluator)?;
-    if let Err(e) = c.planner.begin_episode().await {
+    if let Err(e) = c.planner.begin_episode(&gam_planners::EpisodeInfo { id: episode_id.clone() }).await {
         trace.line(&format!("planner: {e}"));
     }
     apply_events(c, trial, &EventTime::AfterStart, &mut memory, "start").await?;

@@ -6,6 +6,8 @@
 //!   the target in the current frame and answers memory queries from the poses it saw at
 //!   the start of the episode. It exists to measure the rest of the pipeline with perfect
 //!   selection; it needs a simulator.
+//! - `replay=DIR`: replays the selections recorded in an earlier run's episode records
+//!   (`DIR/episodes/<id>/episode.json`), so an episode can be re-run exactly.
 //! - `amnesic`: the oracle without memory: it answers memory queries from what it sees
 //!   now, as a planner that ignores the episode history would. Memory tasks expose it.
 
@@ -57,10 +59,18 @@ pub trait Planner: Send {
         false
     }
     /// Called once after the episode's start keyframe, before any event.
-    async fn begin_episode(&mut self) -> Result<(), PlannerError> {
+    async fn begin_episode(&mut self, episode: &EpisodeInfo) -> Result<(), PlannerError> {
+        let _ = episode;
         Ok(())
     }
     async fn select(&mut self, request: &SelectRequest<'_>) -> Result<SelectAnswer, PlannerError>;
+}
+
+/// Which episode is starting.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct EpisodeInfo {
+    /// `<task>_<variant>_<trial:03>`, the name of its record directory.
+    pub id: String,
 }
 
 /// What planner constructors may use.
@@ -89,6 +99,13 @@ impl Default for Registry {
         let mut r = Self { makers: BTreeMap::new() };
         r.register("oracle", |env, _| Ok(Box::new(OraclePlanner::new(env.world.clone(), true))));
         r.register("amnesic", |env, _| Ok(Box::new(OraclePlanner::new(env.world.clone(), false))));
+        r.register("replay", |_, arg| {
+            let dir = arg.ok_or_else(|| PlannerError::Failed {
+                planner: "replay".into(),
+                message: "give the run directory: --planner replay=DIR".into(),
+            })?;
+            Ok(Box::new(ReplayPlanner::from_run_dir(std::path::Path::new(dir))?))
+        });
         r
     }
 }
@@ -204,7 +221,7 @@ impl Planner for OraclePlanner {
         true
     }
 
-    async fn begin_episode(&mut self) -> Result<(), PlannerError> {
+    async fn begin_episode(&mut self, _episode: &EpisodeInfo) -> Result<(), PlannerError> {
         let truth = self.world.truth(&[]).await.map_err(|e| self.err(format!("the world's truth: {e}")))?;
         self.start = truth.objects;
         Ok(())
@@ -271,5 +288,76 @@ impl Planner for OraclePlanner {
             }
         }
         Ok(SelectAnswer { selections, raw: raw.join("; ") })
+    }
+}
+
+/// Replays recorded planner answers, episode by episode, in the order they were given.
+#[derive(Debug)]
+pub struct ReplayPlanner {
+    dir: std::path::PathBuf,
+    answers: BTreeMap<String, Vec<(String, SelectAnswer)>>,
+    current: Vec<(String, SelectAnswer)>,
+    next: usize,
+}
+
+impl ReplayPlanner {
+    /// Reads every `episodes/*/episode.json` under a run directory.
+    pub fn from_run_dir(dir: &std::path::Path) -> Result<Self, PlannerError> {
+        let err = |message: String| PlannerError::Failed { planner: "replay".into(), message };
+        let episodes = dir.join("episodes");
+        let entries = std::fs::read_dir(&episodes).map_err(|e| err(format!("{}: {e}", episodes.display())))?;
+        let mut answers = BTreeMap::new();
+        for entry in entries.flatten() {
+            let path = entry.path().join("episode.json");
+            let Ok(text) = std::fs::read_to_string(&path) else { continue };
+            let record: serde_json::Value =
+                serde_json::from_str(&text).map_err(|e| err(format!("{}: {e}", path.display())))?;
+            let id = entry.file_name().to_string_lossy().into_owned();
+            let mut list = Vec::new();
+            for e in record["entries"].as_array().map(Vec::as_slice).unwrap_or_default() {
+                let e = &e["entry"];
+                if e["type"] == "planner_answer" {
+                    let step = e["step"].as_str().unwrap_or_default().to_owned();
+                    let answer: SelectAnswer = serde_json::from_value(e["answer"].clone())
+                        .map_err(|x| err(format!("{}: a planner answer of `{step}`: {x}", path.display())))?;
+                    list.push((step, answer));
+                }
+            }
+            answers.insert(id, list);
+        }
+        Ok(Self { dir: dir.to_path_buf(), answers, current: Vec::new(), next: 0 })
+    }
+}
+
+#[async_trait]
+impl Planner for ReplayPlanner {
+    fn name(&self) -> String {
+        "replay".into()
+    }
+
+    async fn begin_episode(&mut self, episode: &EpisodeInfo) -> Result<(), PlannerError> {
+        self.current = self.answers.get(&episode.id).cloned().ok_or_else(|| PlannerError::Failed {
+            planner: self.name(),
+            message: format!("{} has no record of episode `{}`", self.dir.display(), episode.id),
+        })?;
+        self.next = 0;
+        Ok(())
+    }
+
+    async fn select(&mut self, request: &SelectRequest<'_>) -> Result<SelectAnswer, PlannerError> {
+        let Some((step, answer)) = self.current.get(self.next).cloned() else {
+            return Err(PlannerError::Failed {
+                planner: self.name(),
+                message: format!("no recorded answer left for `{}`", request.step),
+            });
+        };
+        if step != request.step {
+            return Err(PlannerError::Failed {
+                planner: self.name(),
+                message: format!("the record answered `{step}` here, the episode asks for `{}`", request.step),
+            });
+        }
+        self.next += 1;
+        Ok(answer)
     }
 }

@@ -46,6 +46,27 @@ fn same_seed_same_report_bytes() {
     for f in ["report.md", "report.csv", "episodes.jsonl", "episodes/sort_into_bowls_id_000/episode.json"] {
         assert!(a.join(f).exists(), "{f}");
     }
+    // Replaying the recorded selections re-runs the episodes exactly.
+    let c = out_dir("det-replay");
+    let replay = format!("replay={}", a.display());
+    let out = gam(&[
+        "eval",
+        &sc,
+        "--planner",
+        &replay,
+        "--trials-id",
+        "2",
+        "--trials-ood",
+        "1",
+        "--seed",
+        "5",
+        "--out",
+        c.to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let rc: serde_json::Value = serde_json::from_slice(&std::fs::read(c.join("report.json")).unwrap()).unwrap();
+    assert!(rc["planner"].as_str().unwrap().starts_with("replay"), "{}", rc["planner"]);
+    assert_eq!(rc["episodes"], report["episodes"], "the replayed episodes differ");
 }
 
 #[test]
