@@ -361,3 +361,87 @@ impl Planner for ReplayPlanner {
         Ok(answer)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use gam_core::wire::FrameHeader;
+    use gam_core::{DepthImage, InstanceImage, Intrinsics, Pose, Rgb8Image};
+
+    fn frame_with(instance: InstanceImage) -> Frame {
+        let (w, h) = (instance.width_px, instance.height_px);
+        Frame {
+            header: FrameHeader {
+                v: gam_core::PROTOCOL_VERSION,
+                camera: "front".into(),
+                seq: 1,
+                stamp_s: 0.0,
+                intrinsics: Intrinsics::from_hfov(w, h, 1.0),
+                T_base_camera: Pose::identity(),
+            },
+            rgb: Rgb8Image::filled(w, h, 0),
+            depth: DepthImage::filled(w, h, 1.0),
+            instance: Some(instance),
+        }
+    }
+
+    #[test]
+    fn visible_point_is_on_the_mask_near_its_centroid() {
+        // An L-shaped mask: its centroid lies off the mask; the point must be on it.
+        let mut inst = InstanceImage::filled(20, 20, 0);
+        for x in 2..18 {
+            let i = inst.index(x, 2);
+            inst.data[i] = 11;
+        }
+        for y in 2..18 {
+            let i = inst.index(2, y);
+            inst.data[i] = 11;
+        }
+        let f = frame_with(inst);
+        let p = visible_point(&f, 11).unwrap();
+        let (c, r) = p.pixel(20, 20).unwrap();
+        assert_eq!(f.instance.as_ref().unwrap().get(c, r), 11);
+        assert!(visible_point(&f, 12).is_none(), "an instance without pixels has no point");
+    }
+
+    #[test]
+    fn unknown_planners_list_the_known_ones() {
+        let r = Registry::default();
+        assert_eq!(r.names(), vec!["amnesic", "oracle", "replay"]);
+        assert!(!r.makers.contains_key("nope"));
+        let err = PlannerError::Unknown { name: "nope".into(), known: r.names().join(", ") };
+        assert_eq!(err.to_string(), "unknown planner `nope` (known: amnesic, oracle, replay)");
+    }
+
+    #[test]
+    fn replay_reads_answers_and_checks_the_step() {
+        let dir = std::env::temp_dir().join(format!("gam-replay-{}", std::process::id()));
+        let ep = dir.join("episodes/t_id_000");
+        std::fs::create_dir_all(&ep).unwrap();
+        let answer = SelectAnswer {
+            selections: vec![Selection { role: "object".into(), points: vec![PixelPoint::new(3.0, 4.0)], none: false }],
+            raw: "object: (3, 4)".into(),
+        };
+        let record = serde_json::json!({"entries": [
+            {"seq": 0, "stamp_s": 0.0, "entry": {"type": "planner_answer", "step": "a", "answer": answer, "latency_ms": 1.0}}
+        ]});
+        std::fs::write(ep.join("episode.json"), record.to_string()).unwrap();
+        let mut p = ReplayPlanner::from_run_dir(&dir).unwrap();
+        let rt = tokio_free_block_on(p.begin_episode(&EpisodeInfo { id: "t_id_000".into() }));
+        assert!(rt.is_ok());
+        assert!(tokio_free_block_on(p.begin_episode(&EpisodeInfo { id: "other".into() })).is_err());
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    /// Polls a future that never waits (the replay planner's calls are synchronous inside).
+    fn tokio_free_block_on<F: std::future::Future>(f: F) -> F::Output {
+        let waker = std::task::Waker::noop();
+        let mut cx = std::task::Context::from_waker(waker);
+        let mut f = std::pin::pin!(f);
+        loop {
+            if let std::task::Poll::Ready(v) = f.as_mut().poll(&mut cx) {
+                return v;
+            }
+        }
+    }
+}
