@@ -7,22 +7,8 @@ use serde::{Deserialize, Serialize};
 /// Version of the episode line format.
 pub const EPISODE_LINE_VERSION: u32 = 1;
 
-/// In-distribution or out-of-distribution trial.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Variant {
-    Id,
-    Ood,
-}
-
-impl Variant {
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Variant::Id => "id",
-            Variant::Ood => "ood",
-        }
-    }
-}
+/// In-distribution or out-of-distribution trial (the scenarios' type).
+pub use gam_scenarios::Variant;
 
 /// Why a step was not completed.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]

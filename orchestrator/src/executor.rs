@@ -193,10 +193,7 @@ pub async fn run_episode(trial: &Trial, c: &mut Components, trace: &mut dyn Trac
         line: EpisodeLine {
             v: EPISODE_LINE_VERSION,
             task: trial.task.clone(),
-            variant: match trial.variant {
-                gam_scenarios::Variant::Id => crate::episode::Variant::Id,
-                gam_scenarios::Variant::Ood => crate::episode::Variant::Ood,
-            },
+            variant: trial.variant,
             trial: trial.trial,
             seed: trial.seed,
             planner: c.planner.name(),

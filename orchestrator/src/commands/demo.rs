@@ -33,27 +33,9 @@ fn save_png(frame: &Frame, path: &Path) -> Result<()> {
     img.save(path).with_context(|| format!("writing {}", path.display()))
 }
 
-/// A visible pixel of the object: the pixel of its instance mask nearest to the mask's
-/// centroid (what an oracle selection would point at).
+/// A visible pixel of the object (what an oracle selection would point at).
 fn point_on(frame: &Frame, o: &ObjectTruth) -> Result<gam_core::PixelPoint> {
-    let inst = frame.instance.as_ref().context("the frame has no instance ids")?;
-    let w = inst.width_px as usize;
-    let pixels: Vec<(f64, f64)> = inst
-        .data
-        .iter()
-        .enumerate()
-        .filter(|(_, &id)| id == o.instance_id)
-        .map(|(i, _)| ((i % w) as f64, (i / w) as f64))
-        .collect();
-    anyhow::ensure!(!pixels.is_empty(), "`{}` is not visible", o.id);
-    let n = pixels.len() as f64;
-    let (cx, cy) = pixels.iter().fold((0.0, 0.0), |a, p| (a.0 + p.0 / n, a.1 + p.1 / n));
-    let best = pixels
-        .iter()
-        .min_by(|a, b| ((a.0 - cx).hypot(a.1 - cy)).total_cmp(&(b.0 - cx).hypot(b.1 - cy)))
-        .copied()
-        .unwrap_or((cx, cy));
-    Ok(gam_core::PixelPoint::new(best.0, best.1))
+    gam_planners::visible_point(frame, o.instance_id).with_context(|| format!("`{}` is not visible", o.id))
 }
 
 #[allow(clippy::print_stdout)]
