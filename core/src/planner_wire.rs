@@ -8,6 +8,7 @@ use crate::wire::ObjectKind;
 
 /// How a target is asked for.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[cfg_attr(feature = "schema", derive(schemars::JsonSchema))]
 #[serde(rename_all = "snake_case")]
 pub enum QueryForm {
     /// An object by colour and kind ("the red block").

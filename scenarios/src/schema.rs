@@ -74,7 +74,6 @@ pub struct ObjectDecl {
     #[schemars(with = "String")]
     pub id: Spanned<String>,
     /// block, cylinder, ball, bowl, cup, bin, plate.
-    #[schemars(with = "KindName")]
     pub kind: gam_core::wire::ObjectKind,
     /// A colour name of the palette (red, green, blue, yellow, orange, purple, white, gray, brown, pink, black).
     #[schemars(with = "String")]
@@ -90,20 +89,6 @@ pub struct ObjectDecl {
 
 fn yes() -> bool {
     true
-}
-
-/// The object kinds, for the schema (the type itself lives in gam-core).
-#[derive(JsonSchema)]
-#[serde(rename_all = "snake_case")]
-#[allow(dead_code)]
-enum KindName {
-    Block,
-    Cylinder,
-    Ball,
-    Bowl,
-    Cup,
-    Bin,
-    Plate,
 }
 
 /// When an event happens.
@@ -151,34 +136,7 @@ pub struct CoverDecl {
 }
 
 /// How a target is asked for: the form decides what a planner must do to answer.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize, JsonSchema)]
-#[serde(rename_all = "snake_case")]
-pub enum QueryForm {
-    /// An object by colour and kind ("the red block").
-    Object,
-    /// The cup that now covers a block (memory: where the block was at the start).
-    CoveringCup,
-    /// Where an object was at the start (memory: a destination point).
-    StartPosition,
-    /// Any object of the listed kinds still outside the destination ("clear until none").
-    AnyRemaining,
-    /// A free spot on the table.
-    FreeSpot,
-}
-
-impl QueryForm {
-    /// The planner protocol's form.
-    pub fn to_wire(self) -> gam_core::planner_wire::QueryForm {
-        use gam_core::planner_wire::QueryForm as W;
-        match self {
-            QueryForm::Object => W::Object,
-            QueryForm::CoveringCup => W::CoveringCup,
-            QueryForm::StartPosition => W::StartPosition,
-            QueryForm::AnyRemaining => W::AnyRemaining,
-            QueryForm::FreeSpot => W::FreeSpot,
-        }
-    }
-}
+pub use gam_core::planner_wire::QueryForm;
 
 /// A target query of a step, for one role.
 #[derive(Debug, Clone, Deserialize, Serialize, JsonSchema)]

@@ -338,7 +338,7 @@ pub(crate) fn draw(s: &Scenario, variant: Variant, trial: u32, seed: u64) -> Res
                 .map(|(role, t)| TargetQuery {
                     role: role.clone(),
                     text: t.text.clone(),
-                    form: t.form.to_wire(),
+                    form: t.form,
                     referent: t.referent.as_ref().map(|r| r.get_ref().clone()),
                     candidates: t.candidates.iter().map(|c| c.get_ref().clone()).collect(),
                     position_m: t.position_m,
