@@ -2,13 +2,14 @@
 //!
 //! It owns the shared types and nothing that runs on its own: geometry (pixel points,
 //! 2D boxes, oriented 3D boxes, poses), images (RGB8, metric depth, instance ids), the
-//! pinhole camera model, the robot model (URDF through `urdf-rs` and `k`), the wire
+//! pinhole camera model, colour (the named palette, CIELAB, white balance), the robot model (URDF through `urdf-rs` and `k`), the wire
 //! messages with their protocol version, the codec that carries them, the key
 //! expressions of a namespace, and helpers that open zenoh sessions and query peers.
 
 pub mod bus;
 pub mod camera;
 pub mod codec;
+pub mod color;
 pub mod geometry;
 pub mod image;
 pub mod keys;

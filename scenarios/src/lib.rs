@@ -37,25 +37,7 @@ impl Variant {
     }
 }
 
-/// The colour names scenario files may use, with their base RGB.
-pub const PALETTE: [(&str, [u8; 3]); 11] = [
-    ("red", [200, 40, 40]),
-    ("green", [40, 160, 60]),
-    ("blue", [40, 70, 200]),
-    ("yellow", [220, 190, 40]),
-    ("orange", [235, 120, 30]),
-    ("purple", [130, 50, 170]),
-    ("white", [228, 228, 222]),
-    ("gray", [128, 128, 128]),
-    ("brown", [120, 75, 40]),
-    ("pink", [235, 120, 170]),
-    ("black", [30, 30, 30]),
-];
-
-/// The RGB of a palette colour.
-pub fn color_rgb(name: &str) -> Option<[u8; 3]> {
-    PALETTE.iter().find(|(n, _)| *n == name).map(|(_, c)| *c)
-}
+pub use gam_core::color::{color_rgb, PALETTE};
 
 /// The roles a target may have.
 pub const ROLES: [&str; 2] = ["object", "destination"];

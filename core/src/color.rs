@@ -1,0 +1,204 @@
+//! Colour: the named palette scenario files use, sRGB to CIELAB, and white balance from
+//! an image (shades of gray), so that perception can compare colours across lighting.
+//!
+//! CIELAB conversion goes through the `palette` crate; the white-balance estimate is the
+//! shades-of-gray method (Finlayson and Trezzi 2004): the illuminant is the Minkowski
+//! p-norm mean of each linear channel over the pixels used.
+
+use palette::{FromColor, Lab, LinSrgb, Srgb};
+
+use crate::image::Rgb8Image;
+
+/// The colour names scenario files may use, with their base sRGB.
+pub const PALETTE: [(&str, [u8; 3]); 11] = [
+    ("red", [200, 40, 40]),
+    ("green", [40, 160, 60]),
+    ("blue", [40, 70, 200]),
+    ("yellow", [220, 190, 40]),
+    ("orange", [235, 120, 30]),
+    ("purple", [130, 50, 170]),
+    ("white", [228, 228, 222]),
+    ("gray", [128, 128, 128]),
+    ("brown", [120, 75, 40]),
+    ("pink", [235, 120, 170]),
+    ("black", [30, 30, 30]),
+];
+
+/// The sRGB of a palette colour.
+pub fn color_rgb(name: &str) -> Option<[u8; 3]> {
+    PALETTE.iter().find(|(n, _)| *n == name).map(|(_, c)| *c)
+}
+
+/// A CIELAB colour (D65): `l` 0..100, `a` green(-)..red(+), `b` blue(-)..yellow(+).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LabColor {
+    pub l: f32,
+    pub a: f32,
+    pub b: f32,
+}
+
+impl LabColor {
+    /// Chroma, the distance from gray.
+    pub fn chroma(&self) -> f32 {
+        self.a.hypot(self.b)
+    }
+
+    /// Hue angle, radians in (-pi, pi].
+    pub fn hue_rad(&self) -> f32 {
+        self.b.atan2(self.a)
+    }
+
+    /// Distance in the (a, b) plane plus `l_weight` times the lightness difference: with
+    /// a small `l_weight` it compares colours under different light intensities.
+    pub fn distance(&self, other: &LabColor, l_weight: f32) -> f32 {
+        let da = self.a - other.a;
+        let db = self.b - other.b;
+        let dl = (self.l - other.l) * l_weight;
+        (da * da + db * db + dl * dl).sqrt()
+    }
+}
+
+/// sRGB (8 bit) to linear RGB, 0..1.
+pub fn srgb_to_linear(rgb: [u8; 3]) -> [f32; 3] {
+    let l: LinSrgb<f32> = Srgb::new(rgb[0], rgb[1], rgb[2]).into_format::<f32>().into_linear();
+    [l.red, l.green, l.blue]
+}
+
+/// Linear RGB (0..1, may exceed 1 after white balance) to CIELAB.
+pub fn linear_to_lab(rgb: [f32; 3]) -> LabColor {
+    let lab = Lab::from_color(LinSrgb::new(rgb[0].max(0.0), rgb[1].max(0.0), rgb[2].max(0.0)));
+    LabColor { l: lab.l, a: lab.a, b: lab.b }
+}
+
+/// sRGB (8 bit) to CIELAB.
+pub fn srgb_to_lab(rgb: [u8; 3]) -> LabColor {
+    linear_to_lab(srgb_to_linear(rgb))
+}
+
+/// Per-channel gains that map the estimated illuminant to neutral gray.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct WhiteBalance {
+    /// Multiplies linear R, G, B.
+    pub gain: [f32; 3],
+}
+
+impl Default for WhiteBalance {
+    fn default() -> Self {
+        Self { gain: [1.0; 3] }
+    }
+}
+
+impl WhiteBalance {
+    /// Shades of gray over the pixels where `use_pixel(index)` is true (all when it
+    /// always is), with Minkowski norm `p` (1 = gray world, large = white patch; 6 is the
+    /// usual choice). The gains keep the mean of the three channels, so overall
+    /// brightness is unchanged. Returns the identity when no pixel is used.
+    pub fn shades_of_gray(image: &Rgb8Image, p: f32, mut use_pixel: impl FnMut(usize) -> bool) -> Self {
+        let lut = linear_lut();
+        let mut sums = [0f64; 3];
+        let mut n = 0usize;
+        // Every second pixel in each direction is plenty for a global estimate.
+        let (w, h) = (image.width_px as usize, image.height_px as usize);
+        for y in (0..h).step_by(2) {
+            for x in (0..w).step_by(2) {
+                let i = y * w + x;
+                if !use_pixel(i) {
+                    continue;
+                }
+                let px = &image.data[i * 3..i * 3 + 3];
+                for k in 0..3 {
+                    sums[k] += f64::from(lut[px[k] as usize]).powf(f64::from(p));
+                }
+                n += 1;
+            }
+        }
+        if n == 0 {
+            return Self::default();
+        }
+        let e = sums.map(|s| (s / n as f64).powf(1.0 / f64::from(p)).max(1e-6));
+        let mean = (e[0] + e[1] + e[2]) / 3.0;
+        Self { gain: e.map(|v| (mean / v) as f32) }
+    }
+
+    /// A pixel, white-balanced, in linear RGB.
+    pub fn apply(&self, rgb: [u8; 3]) -> [f32; 3] {
+        let l = srgb_to_linear(rgb);
+        [l[0] * self.gain[0], l[1] * self.gain[1], l[2] * self.gain[2]]
+    }
+
+    /// A pixel, white-balanced, in CIELAB.
+    pub fn lab(&self, rgb: [u8; 3]) -> LabColor {
+        linear_to_lab(self.apply(rgb))
+    }
+}
+
+/// The sRGB-to-linear table for 8-bit values.
+pub fn linear_lut() -> [f32; 256] {
+    let mut lut = [0f32; 256];
+    for (v, slot) in lut.iter_mut().enumerate() {
+        let c = v as f32 / 255.0;
+        *slot = if c <= 0.040_45 { c / 12.92 } else { ((c + 0.055) / 1.055).powf(2.4) };
+    }
+    lut
+}
+
+/// The palette name nearest to `lab` in the (a, b) plane with lightness weighted by
+/// `l_weight`, among `names` (all palette colours when empty), with its distance.
+pub fn nearest_named<'a>(lab: &LabColor, names: &[&'a str], l_weight: f32) -> Option<(&'a str, f32)> {
+    let candidates: Vec<&'a str> = if names.is_empty() {
+        // The palette's names are 'static, which outlives 'a.
+        PALETTE.iter().map(|(n, _)| *n).collect()
+    } else {
+        names.to_vec()
+    };
+    candidates
+        .into_iter()
+        .filter_map(|n| color_rgb(n).map(|c| (n, srgb_to_lab(c).distance(lab, l_weight))))
+        .min_by(|a, b| a.1.total_cmp(&b.1))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn lab_of_white_and_red() {
+        let w = srgb_to_lab([255, 255, 255]);
+        assert!((w.l - 100.0).abs() < 0.5 && w.chroma() < 1.0, "{w:?}");
+        let r = srgb_to_lab([255, 0, 0]);
+        assert!((r.l - 53.2).abs() < 0.5 && (r.a - 80.1).abs() < 1.0 && (r.b - 67.2).abs() < 1.0, "{r:?}");
+        let lut = linear_lut();
+        for v in [0u8, 10, 128, 255] {
+            assert!((lut[v as usize] - srgb_to_linear([v, v, v])[0]).abs() < 1e-5);
+        }
+    }
+
+    #[test]
+    fn white_balance_undoes_a_warm_light() {
+        // A gray scene lit by a warm light (R x1.3, B x0.6 in linear terms).
+        let warm = |c: [u8; 3]| {
+            let l = srgb_to_linear(c);
+            let m = [l[0] * 1.3, l[1], l[2] * 0.6];
+            let enc = |v: f32| {
+                let v = v.clamp(0.0, 1.0);
+                let s = if v <= 0.003_130_8 { v * 12.92 } else { 1.055 * v.powf(1.0 / 2.4) - 0.055 };
+                (s * 255.0).round() as u8
+            };
+            [enc(m[0]), enc(m[1]), enc(m[2])]
+        };
+        let mut img = Rgb8Image::filled(40, 40, 0);
+        for y in 0..40 {
+            for x in 0..40 {
+                let base = if (x / 10 + y / 10) % 2 == 0 { [150, 150, 150] } else { [90, 90, 90] };
+                img.put(x, y, warm(base));
+            }
+        }
+        let wb = WhiteBalance::shades_of_gray(&img, 6.0, |_| true);
+        let lab = wb.lab(warm([150, 150, 150]));
+        assert!(lab.chroma() < 2.0, "balanced gray has chroma {}", lab.chroma());
+        assert!(srgb_to_lab(warm([150, 150, 150])).chroma() > 10.0, "the warm light tints gray");
+        // A red object under the warm light stays nearest to red after balancing.
+        let red = wb.lab(warm([200, 40, 40]));
+        assert_eq!(nearest_named(&red, &["red", "orange", "pink", "purple"], 0.3).map(|x| x.0), Some("red"));
+    }
+}
