@@ -105,7 +105,7 @@ pub async fn run_episode(trial: &Trial, c: &mut Components, trace: &mut dyn Trac
     let mut memory = EpisodeMemory::new(&episode_id, gam_memory::MemoryConfig::default());
     let reset = c.world.reset(&trial.scene, trial.seed).await?;
     memory.observe_state(&reset.state);
-    let with_instance = c.planner.needs_instance_ids();
+    let with_instance = wants_instance_ids(c);
     let frame = c.world.frame(with_instance).await?;
     memory.add_keyframe("start", None, frame, reset.state.clone());
     c.evaluator.begin_episode(&c.world).await.map_err(EpisodeError::Evaluator)?;
@@ -113,9 +113,11 @@ pub async fn run_episode(trial: &Trial, c: &mut Components, trace: &mut dyn Trac
         trace.line(&format!("planner: {e}"));
     }
     apply_events(c, trial, &EventTime::AfterStart, &mut memory, "start").await?;
+    // What the task designer describes: the task's objects, not the OOD distractors.
     let objects: Vec<ObjectDescription> = trial
         .objects
         .iter()
+        .filter(|o| !o.distractor)
         .map(|o| ObjectDescription { id: o.id.clone(), kind: o.kind, color: o.color.clone(), size_m: o.size_m })
         .collect();
     let mut lines: Vec<StepLine> = Vec::new();
@@ -207,6 +209,23 @@ pub async fn run_episode(trial: &Trial, c: &mut Components, trace: &mut dyn Trac
     })
 }
 
+/// Whether frames must carry instance ids: for a simulator-only planner, or for the
+/// evaluator's judgement of selections (the planner then gets them stripped).
+fn wants_instance_ids(c: &Components) -> bool {
+    c.planner.needs_instance_ids() || c.evaluator.judges_selections()
+}
+
+/// The frame as a planner may see it: without instance ids unless it needs them.
+fn planner_view(frame: &gam_core::wire::Frame, needs_instance_ids: bool) -> std::borrow::Cow<'_, gam_core::wire::Frame> {
+    if needs_instance_ids || frame.instance.is_none() {
+        std::borrow::Cow::Borrowed(frame)
+    } else {
+        let mut f = frame.clone();
+        f.instance = None;
+        std::borrow::Cow::Owned(f)
+    }
+}
+
 /// Moves the arm to the observation pose (the Panda's ready pose, gripper open) so that
 /// it does not hide the table from the camera when the planner looks, as a robot
 /// retreats before a new selection. Joint-space path at half the velocity limits.
@@ -253,20 +272,24 @@ async fn run_step(
     while attempts < step.attempts {
         attempts += 1;
         observe_pose(c).await?;
-        let frame = c.world.frame(c.planner.needs_instance_ids()).await?;
+        let frame = c.world.frame(wants_instance_ids(c)).await?;
         let context: Vec<gam_memory::Keyframe> = match step.context {
             Context::None => Vec::new(),
             Context::FirstKeyframe => memory.first_keyframe().into_iter().cloned().collect(),
             Context::Recent => memory.last_keyframes(3).into_iter().cloned().collect(),
         };
+        let needs = c.planner.needs_instance_ids();
+        let frame_view = planner_view(&frame, needs);
+        let context_views: Vec<_> = context.iter().map(|k| planner_view(&k.frame, needs)).collect();
         let request = SelectRequest {
             step: id,
             instruction: &trial.instruction,
             queries: &step.targets,
-            frame: &frame,
+            frame: &frame_view,
             context: context
                 .iter()
-                .map(|k| ContextFrame { label: &k.label, stamp_s: k.stamp_s, frame: &k.frame })
+                .zip(&context_views)
+                .map(|(k, f)| ContextFrame { label: &k.label, stamp_s: k.stamp_s, frame: f })
                 .collect(),
             objects,
         };
@@ -293,6 +316,20 @@ async fn run_step(
         trace.line(&format!("step {id}: planner {}: {}", c.planner.name(), answer.raw));
         if answer.selections.iter().any(|s| s.none || s.points.is_empty()) {
             return Ok((false, Some(StepCause::PlannerNone), attempts));
+        }
+        // The evaluator's judgement of the selection (sim only), kept for blame.
+        let mut wrong: Option<String> = None;
+        match c.evaluator.judge_selection(&c.world, &frame, &step.targets, &answer).await {
+            Ok(verdicts) => {
+                for (role, verdict) in verdicts {
+                    if let Some(why) = verdict {
+                        memory.note(format!("selection check on {id}: {role}: wrong: {why}"));
+                        trace.line(&format!("step {id}: selection of {role} is wrong: {why}"));
+                        wrong.get_or_insert(format!("{role}: {why}"));
+                    }
+                }
+            }
+            Err(e) => memory.note(format!("selection check on {id} failed: {e}")),
         }
         // Reinitialise the skill's tracker with the selected points.
         let points: Vec<LabelledPoint> = answer
@@ -345,10 +382,17 @@ async fn run_step(
             preempt: false,
         };
         memory.record(Entry::SkillGoal { step: id.into(), goal: goal.clone() });
+        let mut unseen_roles: Vec<String> = Vec::new();
         let result = match c.skill.send(&goal).await {
             Ok(mut handle) => loop {
                 match handle.next().await {
                     Ok(GoalEvent::Feedback(f)) => {
+                        unseen_roles = f
+                            .prompts
+                            .iter()
+                            .filter(|p| !p.visible && !f.prompts.iter().any(|q| q.role == p.role && q.visible))
+                            .map(|p| p.role.clone())
+                            .collect();
                         memory.observe_state(&f.state);
                         memory.record(Entry::SkillFeedback { step: id.into(), feedback: f });
                     }
@@ -380,7 +424,11 @@ async fn run_step(
             return Ok((true, None, attempts));
         }
         last_cause = Some(match (result.outcome, result.cause) {
+            // A wrong selection explains whatever followed from it.
+            _ if wrong.is_some() => StepCause::PlannerWrong,
             (Outcome::Succeeded, _) => eval_cause.unwrap_or(StepCause::NotAchieved),
+            // Not grounded because the tracker no longer saw the target's points.
+            (_, Some(FailureCause::TargetNotGrounded)) if !unseen_roles.is_empty() => StepCause::TrackerLost,
             (_, Some(f)) => cause_of(f),
             _ => StepCause::Internal,
         });

@@ -719,6 +719,10 @@ pub fn render_side_by_side(runs: &[(String, Report)]) -> String {
         cells.push(opt_pct(report.average.retention));
     }
     out.push_str(&row(&cells));
+    for (label, report) in runs {
+        let _ = write!(out, "\n## Failure causes: `{label}`\n\n");
+        out.push_str(&causes_table(report));
+    }
     out
 }
 

@@ -240,6 +240,11 @@ pub(crate) fn draw(s: &Scenario, variant: Variant, trial: u32, seed: u64) -> Res
         let used: Vec<&str> = f.objects.iter().map(|o| o.color.get_ref().as_str()).collect();
         for k in 0..n {
             // Alternate: same colour as a task object but another kind; another colour of a task kind.
+            // Alternate: the colour of a task object on another kind (a ball or a plate);
+            // a task object's kind in the unused palette colour nearest to its colour
+            // (an orange block beside the red one).
+            let graspable: Vec<&ObjectDecl> =
+                f.objects.iter().filter(|o| matches!(o.kind, ObjectKind::Block | ObjectKind::Cylinder)).collect();
             let (kind, color) = if k % 2 == 0 && !used.is_empty() {
                 (
                     if rng.gen_bool(0.5) { ObjectKind::Ball } else { ObjectKind::Plate },
@@ -247,8 +252,16 @@ pub(crate) fn draw(s: &Scenario, variant: Variant, trial: u32, seed: u64) -> Res
                 )
             } else {
                 let free: Vec<&str> = crate::PALETTE.iter().map(|(n, _)| *n).filter(|n| !used.contains(n)).collect();
-                let c = free.get(rng.gen_range(0..free.len().max(1))).copied().unwrap_or("gray");
-                (if rng.gen_bool(0.5) { ObjectKind::Block } else { ObjectKind::Cylinder }, c.to_owned())
+                let like = graspable.get(rng.gen_range(0..graspable.len().max(1))).copied();
+                let kind = like.map_or(ObjectKind::Block, |o| o.kind);
+                let near = like.and_then(|o| color_rgb(o.color.get_ref())).and_then(|rgb| {
+                    let lab = gam_core::color::srgb_to_lab(rgb);
+                    gam_core::color::nearest_named(&lab, &free, 0.5).map(|(n, _)| n)
+                });
+                let c = near
+                    .or_else(|| free.get(rng.gen_range(0..free.len().max(1))).copied())
+                    .unwrap_or("gray");
+                (kind, c.to_owned())
             };
             let size = match kind {
                 ObjectKind::Plate => [0.09, 0.09, 0.012],

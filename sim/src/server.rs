@@ -50,9 +50,34 @@ pub struct WorldServer {
     keys: KeySpace,
 }
 
+/// What a world server serves beyond the robot and camera.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ServeOptions {
+    /// Serve `sim/truth` (object poses and predicates). Without it the world answers only
+    /// what a real robot does (frames, state, execute) plus `sim/reset` and `sim/event`,
+    /// so perception that must not read truth can be run against it.
+    pub truth: bool,
+}
+
+impl Default for ServeOptions {
+    fn default() -> Self {
+        Self { truth: true }
+    }
+}
+
 impl WorldServer {
-    /// Starts serving `world` on `session` under `keys`.
+    /// Starts serving `world` on `session` under `keys`, truth included.
     pub async fn start(session: &Session, world: World, keys: KeySpace) -> Result<Self, ServerError> {
+        Self::start_with(session, world, keys, ServeOptions::default()).await
+    }
+
+    /// Starts serving `world` with `options`.
+    pub async fn start_with(
+        session: &Session,
+        world: World,
+        keys: KeySpace,
+        options: ServeOptions,
+    ) -> Result<Self, ServerError> {
         let camera = world.camera().name.clone();
         let (tx, rx) = mpsc::channel::<(Kind, Query)>();
         let routes = [
@@ -71,7 +96,7 @@ impl WorldServer {
         let state_pub =
             session.declare_publisher(keys.robot_state()).await.map_err(|e| declare_err(&keys.robot_state(), e))?;
         let mut queryables = Vec::new();
-        for (kind, key) in routes {
+        for (kind, key) in routes.into_iter().filter(|(k, _)| options.truth || *k != Kind::Truth) {
             let tx = tx.clone();
             let q = session
                 .declare_queryable(key.clone())

@@ -59,7 +59,16 @@ pub struct EvalArgs {
     /// Run directory: episodes.jsonl, report.{json,md,csv}, episodes/<id>/.
     #[arg(long, default_value = "runs/eval")]
     pub out: PathBuf,
+    /// Run the 2 x 2 perception ablation (planner oracle|vision x grounder
+    /// sim-truth|vision), one run directory each under --out, and write the side-by-side
+    /// report to OUT/ablation.md. --planner and --grounder are then ignored.
+    #[arg(long)]
+    pub ablation: bool,
 }
+
+/// The planner x grounder pairs of `gam eval --ablation`, in report order.
+pub const ABLATION: [(&str, &str); 4] =
+    [("oracle", "sim-truth"), ("oracle", "vision"), ("vision", "sim-truth"), ("vision", "vision")];
 
 #[derive(Debug, clap::Args)]
 pub struct RunArgs {
@@ -167,8 +176,45 @@ fn episode_dir(line: &EpisodeLine) -> String {
 #[allow(clippy::print_stdout)]
 pub fn eval(args: EvalArgs) -> Result<()> {
     let scenarios = load_scenarios(&args.scenarios)?;
-    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
-    let jsonl = args.out.join("episodes.jsonl");
+    if !args.ablation {
+        let (rep, n, wall_s) = eval_one(&scenarios, &args, &args.run, &args.out)?;
+        println!("{}", report::render_markdown(&rep));
+        println!(
+            "eval: {n} episodes in {wall_s:.1} s wall, {:.2} episodes/s; results in {}",
+            n as f64 / wall_s.max(1e-9),
+            args.out.display()
+        );
+        return Ok(());
+    }
+    let mut runs = Vec::new();
+    for (planner, grounder) in ABLATION {
+        let mut run = args.run.clone();
+        run.planner = planner.to_owned();
+        run.skill.grounder = grounder.to_owned();
+        let label = format!("{planner}+{grounder}");
+        let out = args.out.join(&label);
+        let (rep, n, wall_s) = eval_one(&scenarios, &args, &run, &out)?;
+        println!("eval {label}: {n} episodes in {wall_s:.1} s wall; results in {}", out.display());
+        runs.push((label, rep));
+    }
+    let text = report::render_side_by_side(&runs);
+    let path = args.out.join("ablation.md");
+    std::fs::write(&path, &text).with_context(|| format!("writing {}", path.display()))?;
+    println!("{text}");
+    println!("ablation: side-by-side report in {}", path.display());
+    Ok(())
+}
+
+/// Runs every trial of `scenarios` with `run`'s components into `out`; returns the
+/// report, the episode count and the wall time.
+fn eval_one(
+    scenarios: &[Scenario],
+    args: &EvalArgs,
+    run: &RunOptions,
+    out: &Path,
+) -> Result<(report::Report, usize, f64)> {
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let jsonl = out.join("episodes.jsonl");
     let mut file = std::fs::File::create(&jsonl).with_context(|| format!("creating {}", jsonl.display()))?;
     let plan: Vec<(usize, Variant, u32)> = scenarios
         .iter()
@@ -180,9 +226,8 @@ pub fn eval(args: EvalArgs) -> Result<()> {
         })
         .collect();
     let started = Instant::now();
-    let out = args.out.clone();
     let lines = super::runtime()?.block_on(async {
-        let (mut c, hosted) = components(&args.run).await?;
+        let (mut c, hosted) = components(run).await?;
         let bar = indicatif::ProgressBar::new(plan.len() as u64);
         bar.set_style(
             indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} episodes, {elapsed} [{msg}]")
@@ -211,22 +256,15 @@ pub fn eval(args: EvalArgs) -> Result<()> {
     })?;
     let wall_s = started.elapsed().as_secs_f64();
     let meta = report::RunMeta {
-        planner: args.run.planner.clone(),
-        grounder: args.run.skill.grounder.clone(),
-        tracker: args.run.skill.tracker.clone(),
+        planner: run.planner.clone(),
+        grounder: run.skill.grounder.clone(),
+        tracker: run.skill.tracker.clone(),
         seed: args.seed,
     };
     let order: Vec<String> = scenarios.iter().map(|s| s.name().to_owned()).collect();
     let rep = report::build_with_task_order(&lines, &meta, &order);
-    report::write_all(&rep, &args.out)?;
-    println!("{}", report::render_markdown(&rep));
-    println!(
-        "eval: {} episodes in {wall_s:.1} s wall, {:.2} episodes/s; results in {}",
-        lines.len(),
-        lines.len() as f64 / wall_s.max(1e-9),
-        args.out.display()
-    );
-    Ok(())
+    report::write_all(&rep, out)?;
+    Ok((rep, lines.len(), wall_s))
 }
 
 #[allow(clippy::print_stdout)]

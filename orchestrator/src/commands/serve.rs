@@ -19,6 +19,10 @@ pub struct WorldArgs {
     /// Simulated seconds per action target.
     #[arg(long, default_value_t = 0.1)]
     pub control_period_s: f64,
+    /// Do not serve `sim/truth`, as a real robot would not (the oracle planner, the
+    /// sim-truth grounder and tracker, and the sim evaluator then cannot run).
+    #[arg(long)]
+    pub no_truth: bool,
 }
 
 pub fn world(args: WorldArgs) -> Result<()> {
@@ -36,7 +40,8 @@ pub fn world(args: WorldArgs) -> Result<()> {
     let bus_config = args.bus.config(&format!("tcp/127.0.0.1:{}", bus::DEFAULT_PORT));
     super::runtime()?.block_on(async move {
         let session = bus::open(&bus_config).await.context("opening the zenoh session")?;
-        let server = WorldServer::start(&session, World::new(config), keys).await?;
+        let options = gam_sim::server::ServeOptions { truth: !args.no_truth };
+        let server = WorldServer::start_with(&session, World::new(config), keys, options).await?;
         tracing::info!(listen = ?bus_config.listen, connect = ?bus_config.connect, "gam world ready; Ctrl-C stops it");
         tokio::signal::ctrl_c().await.context("waiting for Ctrl-C")?;
         server.shutdown();
