@@ -10,6 +10,11 @@
 //!   (`DIR/episodes/<id>/episode.json`), so an episode can be re-run exactly.
 //! - `amnesic`: the oracle without memory: it answers memory queries from what it sees
 //!   now, as a planner that ignores the episode history would. Memory tasks expose it.
+//! - `vision`: answers from pixels only ([`vision`]): the current frame's RGB and depth,
+//!   the context frames from memory and the object descriptions; it never reads instance
+//!   ids and gets no handle to the world's truth.
+
+pub mod vision;
 
 use std::collections::BTreeMap;
 
@@ -99,6 +104,7 @@ impl Default for Registry {
         let mut r = Self { makers: BTreeMap::new() };
         r.register("oracle", |env, _| Ok(Box::new(OraclePlanner::new(env.world.clone(), true))));
         r.register("amnesic", |env, _| Ok(Box::new(OraclePlanner::new(env.world.clone(), false))));
+        r.register("vision", |_, _| Ok(Box::new(vision::VisionPlanner::new())));
         r.register("replay", |_, arg| {
             let dir = arg.ok_or_else(|| PlannerError::Failed {
                 planner: "replay".into(),
@@ -407,10 +413,10 @@ mod tests {
     #[test]
     fn unknown_planners_list_the_known_ones() {
         let r = Registry::default();
-        assert_eq!(r.names(), vec!["amnesic", "oracle", "replay"]);
+        assert_eq!(r.names(), vec!["amnesic", "oracle", "replay", "vision"]);
         assert!(!r.makers.contains_key("nope"));
         let err = PlannerError::Unknown { name: "nope".into(), known: r.names().join(", ") };
-        assert_eq!(err.to_string(), "unknown planner `nope` (known: amnesic, oracle, replay)");
+        assert_eq!(err.to_string(), "unknown planner `nope` (known: amnesic, oracle, replay, vision)");
     }
 
     #[test]

@@ -128,15 +128,23 @@ fn draw_position(
     })
 }
 
-/// A variant of an object for OOD trials: another shape of the same role, another size.
+/// A variant of an object for OOD trials: another instance of the same kind (the query
+/// text names the kind, so the kind stays): other proportions and size. A block becomes
+/// a cuboid of another aspect, a cylinder another radius and height.
 fn other_instance(rng: &mut ChaCha8Rng, o: &ObjectDecl) -> (ObjectKind, [f64; 3]) {
     let s = o.size_m;
     match o.kind {
-        ObjectKind::Block | ObjectKind::Cylinder if o.vary_instance => {
-            let k = if rng.gen_bool(0.5) { ObjectKind::Block } else { ObjectKind::Cylinder };
+        ObjectKind::Block if o.vary_instance => {
             let scale = rng.gen_range(0.85..1.15);
-            let w = (s[0] * scale).min(0.06);
-            (k, [w, if k == ObjectKind::Block { (s[1] * scale).min(0.06) } else { w }, s[2] * rng.gen_range(0.85..1.2)])
+            let aspect = rng.gen_range(0.75..1.0);
+            (
+                (ObjectKind::Block),
+                [(s[0] * scale).min(0.06), (s[1] * scale * aspect).min(0.06), s[2] * rng.gen_range(0.8..1.25)],
+            )
+        }
+        ObjectKind::Cylinder if o.vary_instance => {
+            let w = (s[0] * rng.gen_range(0.8..1.15)).min(0.06);
+            (ObjectKind::Cylinder, [w, w, s[2] * rng.gen_range(0.85..1.3)])
         }
         ObjectKind::Bowl if o.vary_instance => {
             let scale = rng.gen_range(0.9..1.1);
@@ -258,9 +266,7 @@ pub(crate) fn draw(s: &Scenario, variant: Variant, trial: u32, seed: u64) -> Res
                     let lab = gam_core::color::srgb_to_lab(rgb);
                     gam_core::color::nearest_named(&lab, &free, 0.5).map(|(n, _)| n)
                 });
-                let c = near
-                    .or_else(|| free.get(rng.gen_range(0..free.len().max(1))).copied())
-                    .unwrap_or("gray");
+                let c = near.or_else(|| free.get(rng.gen_range(0..free.len().max(1))).copied()).unwrap_or("gray");
                 (kind, c.to_owned())
             };
             let size = match kind {
