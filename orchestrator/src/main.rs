@@ -55,6 +55,8 @@ enum Bench {
     SkillRtt(commands::bench::SkillRttArgs),
     /// GAM observation building for a 640x480 frame and four objects.
     Observation(commands::bench::ObservationArgs),
+    /// Time the vision planner's segmentation and selection on the paper scenarios.
+    Planner(commands::bench::PlannerArgs),
 }
 
 /// Logs to stderr and ignores write errors: a closed stderr (a pipe whose reader left)
@@ -88,6 +90,7 @@ fn main() -> Result<()> {
         Command::Bench { what: Bench::Render(args) } => commands::bench::render(args),
         Command::Bench { what: Bench::SkillRtt(args) } => commands::bench::skill_rtt(args),
         Command::Bench { what: Bench::Observation(args) } => commands::bench::observation(args),
+        Command::Bench { what: Bench::Planner(args) } => commands::bench::planner(args),
         Command::Demo(args) => commands::demo::run(args),
         Command::Eval(args) => commands::eval::eval(args),
         Command::Run(args) => commands::eval::run(args),

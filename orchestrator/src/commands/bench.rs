@@ -213,3 +213,101 @@ pub fn observation(args: ObservationArgs) -> Result<()> {
     );
     Ok(())
 }
+
+#[derive(Debug, clap::Args)]
+pub struct PlannerArgs {
+    /// Selections to time.
+    #[arg(long, default_value_t = 50)]
+    pub iterations: usize,
+}
+
+/// A rendered 640x480 frame of a paper scenario's trial after its start events, the start
+/// frame, and the task objects' descriptions.
+fn scenario_frames(
+    task: &str,
+    variant: gam_scenarios::Variant,
+) -> Result<(gam_scenarios::Trial, gam_core::wire::Frame, gam_core::wire::Frame, World)> {
+    let scenario = gam_scenarios::builtin()
+        .map_err(|e| anyhow::anyhow!("{e}"))?
+        .into_iter()
+        .find(|s| s.name() == task)
+        .ok_or_else(|| anyhow::anyhow!("no built-in scenario `{task}`"))?;
+    let trial = scenario.trial(variant, 0, scenario.trial_seed(0, variant, 0)).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let mut world = World::new(WorldConfig::panda()?);
+    world.reset(&trial.scene, trial.seed).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let start = world.render_now();
+    for e in trial.events.iter().filter(|e| e.when == gam_scenarios::EventTime::AfterStart) {
+        world.apply_event(&e.event).map_err(|e| anyhow::anyhow!("{e}"))?;
+    }
+    let now = world.render_now();
+    Ok((trial, start, now, world))
+}
+
+/// Times the vision planner: segmentation of one frame, and a whole selection (both
+/// target queries of a step; memory queries segment the start frame once per episode)
+/// on the first ID and OOD trial of each paper task.
+#[allow(clippy::print_stdout)]
+pub fn planner(args: PlannerArgs) -> Result<()> {
+    use gam_planners::vision::VisionPlanner;
+    use gam_planners::{ContextFrame, SelectRequest};
+    anyhow::ensure!(args.iterations > 0, "--iterations must be at least 1");
+    let mut all = Vec::new();
+    for task in ["sort_into_bowls", "clear_the_table", "uncover_rgb", "restore_layout"] {
+        for variant in [gam_scenarios::Variant::Id, gam_scenarios::Variant::Ood] {
+            let (trial, start, mut now, _) = scenario_frames(task, variant)?;
+            now.instance = None;
+            let objects: Vec<gam_core::planner_wire::ObjectDescription> = trial
+                .objects
+                .iter()
+                .filter(|o| !o.distractor)
+                .map(|o| gam_core::planner_wire::ObjectDescription {
+                    id: o.id.clone(),
+                    kind: o.kind,
+                    color: o.color.clone(),
+                    size_m: o.size_m,
+                })
+                .collect();
+            let step = &trial.steps[0];
+            let request = SelectRequest {
+                step: &step.id,
+                instruction: &trial.instruction,
+                queries: &step.targets,
+                frame: &now,
+                context: vec![ContextFrame { label: "start", stamp_s: 0.0, frame: &start }],
+                objects: &objects,
+            };
+            let mut planner = VisionPlanner::new();
+            let mut seg_ms = Vec::new();
+            let mut sel_ms = Vec::new();
+            for i in 0..args.iterations + 3 {
+                let t = Instant::now();
+                std::hint::black_box(planner.segment(&now));
+                let seg = t.elapsed().as_secs_f64() * 1e3;
+                // A new episode each time: the start frame is segmented inside.
+                planner.reset();
+                let t = Instant::now();
+                let answer = planner.select_now(&request)?;
+                let sel = t.elapsed().as_secs_f64() * 1e3;
+                std::hint::black_box(&answer);
+                if i >= 3 {
+                    seg_ms.push(seg);
+                    sel_ms.push(sel);
+                }
+            }
+            let (seg50, _, _) = summary(seg_ms);
+            let (sel50, sel90, _) = summary(sel_ms.clone());
+            all.extend(sel_ms);
+            println!(
+                "vision planner, {task} {} step `{}` ({} queries): segmentation median {seg50:.2} ms; selection median {sel50:.2} ms, p90 {sel90:.2} ms",
+                variant.as_str(),
+                step.id,
+                step.targets.len()
+            );
+        }
+    }
+    let (p50, p90, _) = summary(all);
+    println!(
+        "vision planner selection over all, 640x480 on one thread: median {p50:.2} ms, p90 {p90:.2} ms (target < 20 ms)"
+    );
+    Ok(())
+}
