@@ -88,7 +88,9 @@ impl Evaluator {
                 instance_ids::NOTHING => "nothing".into(),
                 instance_ids::TABLE => "the table".into(),
                 instance_ids::ROBOT => "the robot".into(),
-                _ => now.iter().find(|o| o.instance_id == id).map_or_else(|| format!("instance {id}"), |o| o.id.clone()),
+                _ => {
+                    now.iter().find(|o| o.instance_id == id).map_or_else(|| format!("instance {id}"), |o| o.id.clone())
+                }
             }
         };
         let camera = frame.camera();
@@ -119,7 +121,9 @@ impl Evaluator {
                 }
                 QueryForm::AnyRemaining => {
                     let ok = q.candidates.iter().filter_map(|id| find(id)).any(|o| {
-                        o.instance_id == hit && !o.held && !o.resting_on.as_deref().and_then(find).is_some_and(|s| s.kind.is_container())
+                        o.instance_id == hit
+                            && !o.held
+                            && !o.resting_on.as_deref().and_then(find).is_some_and(|s| s.kind.is_container())
                     });
                     (!ok).then(|| format!("pointed at {}, which is not a remaining candidate", name_of(hit)))
                 }
@@ -128,9 +132,8 @@ impl Evaluator {
                     match (was, at) {
                         (Some(o), Some(at)) => {
                             let d = (at.x - o.pose.translation_m[0]).hypot(at.y - o.pose.translation_m[1]);
-                            (d > SELECTION_PLACE_TOLERANCE_M).then(|| {
-                                format!("the point is {:.0} mm from where {} was at the start", d * 1e3, o.id)
-                            })
+                            (d > SELECTION_PLACE_TOLERANCE_M)
+                                .then(|| format!("the point is {:.0} mm from where {} was at the start", d * 1e3, o.id))
                         }
                         _ => None,
                     }

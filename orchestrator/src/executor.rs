@@ -216,7 +216,10 @@ fn wants_instance_ids(c: &Components) -> bool {
 }
 
 /// The frame as a planner may see it: without instance ids unless it needs them.
-fn planner_view(frame: &gam_core::wire::Frame, needs_instance_ids: bool) -> std::borrow::Cow<'_, gam_core::wire::Frame> {
+fn planner_view(
+    frame: &gam_core::wire::Frame,
+    needs_instance_ids: bool,
+) -> std::borrow::Cow<'_, gam_core::wire::Frame> {
     if needs_instance_ids || frame.instance.is_none() {
         std::borrow::Cow::Borrowed(frame)
     } else {

@@ -57,6 +57,8 @@ enum Bench {
     Observation(commands::bench::ObservationArgs),
     /// Time the vision planner's segmentation and selection on the paper scenarios.
     Planner(commands::bench::PlannerArgs),
+    /// Time the vision grounder (with the robot self-filter) on the paper scenarios.
+    Grounder(commands::bench::GrounderArgs),
 }
 
 /// Logs to stderr and ignores write errors: a closed stderr (a pipe whose reader left)
@@ -91,6 +93,7 @@ fn main() -> Result<()> {
         Command::Bench { what: Bench::SkillRtt(args) } => commands::bench::skill_rtt(args),
         Command::Bench { what: Bench::Observation(args) } => commands::bench::observation(args),
         Command::Bench { what: Bench::Planner(args) } => commands::bench::planner(args),
+        Command::Bench { what: Bench::Grounder(args) } => commands::bench::grounder(args),
         Command::Demo(args) => commands::demo::run(args),
         Command::Eval(args) => commands::eval::eval(args),
         Command::Run(args) => commands::eval::run(args),

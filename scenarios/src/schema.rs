@@ -286,19 +286,19 @@ pub struct OodDecl {
 }
 
 fn intensity() -> [f64; 2] {
-    [0.4, 1.1]
+    [0.3, 1.4]
 }
 fn ambient() -> [f64; 2] {
-    [0.3, 0.6]
+    [0.25, 0.6]
 }
 fn kelvin() -> [f64; 2] {
-    [3000.0, 7500.0]
+    [2700.0, 9000.0]
 }
 fn hue() -> f64 {
-    12.0
+    18.0
 }
 fn distractors() -> [u32; 2] {
-    [1, 3]
+    [2, 4]
 }
 
 impl Default for OodDecl {

@@ -95,6 +95,30 @@ fn surface(rng: &mut ChaCha8Rng, near: &[[u8; 3]]) -> Surface {
     }
 }
 
+/// A place touching-close (4 to 12 mm) to one of the task objects already placed, that
+/// overlaps nothing; `None` when no angle around the chosen object is free.
+fn clutter_position(rng: &mut ChaCha8Rng, task: &[ObjectSpec], placed: &[Placed], radius: f64) -> Option<[f64; 2]> {
+    if task.is_empty() {
+        return None;
+    }
+    let o = &task[rng.gen_range(0..task.len())];
+    let r_o = footprint_radius(o.kind, &o.size_m);
+    let gap = rng.gen_range(0.004..0.012);
+    let start = rng.gen_range(0.0..std::f64::consts::TAU);
+    for k in 0..12 {
+        let a = start + k as f64 * std::f64::consts::TAU / 12.0;
+        let d = r_o + radius + gap;
+        let xy = [o.position_m[0] + d * a.cos(), o.position_m[1] + d * a.sin()];
+        let clear = placed.iter().all(|p| (p.xy[0] - xy[0]).hypot(p.xy[1] - xy[1]) >= p.radius + radius + 0.003);
+        // Stay on the reachable part of the table.
+        let on_table = (0.3..=0.7).contains(&xy[0]) && xy[1].abs() <= 0.38;
+        if clear && on_table {
+            return Some(xy);
+        }
+    }
+    None
+}
+
 struct Placed {
     xy: [f64; 2],
     radius: f64,
@@ -276,7 +300,16 @@ pub(crate) fn draw(s: &Scenario, variant: Variant, trial: u32, seed: u64) -> Res
             };
             let radius = footprint_radius(kind, &size);
             let id = format!("distractor_{k}");
-            let Ok(xy) = draw_position(&mut rng, s, &placed, radius, None, &id) else { break };
+            // Half of them stand in clutter: next to a task object, a few millimetres
+            // off, where a segmentation by colour and depth has to tell them apart.
+            let beside = if rng.gen_bool(0.5) { clutter_position(&mut rng, &objects, &placed, radius) } else { None };
+            let xy = match beside {
+                Some(xy) => xy,
+                None => match draw_position(&mut rng, s, &placed, radius, None, &id) {
+                    Ok(xy) => xy,
+                    Err(_) => break,
+                },
+            };
             placed.push(Placed { xy, radius });
             let rgb = color_rgb(&color).unwrap_or([128, 128, 128]);
             objects.push(ObjectSpec {

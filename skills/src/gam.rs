@@ -4,6 +4,10 @@
 //! H joint targets, of which the first `n_exec` are executed on the world (robot) in
 //! lockstep; then it queries again, until the head is done, fails, or a limit is hit.
 //!
+//! Per query the skill reads the robot state first and renders the robot's own pixels
+//! from it ([`RobotView`], the self-filter): the tracker and the grounder get it with the
+//! frame, so that pixel-based ones never take the arm for an object.
+//!
 //! Also here: the tracker service (`<ns>/tracker/<name>/reinit`), so that the
 //! orchestrator (or anything else) can reinitialise the skill's tracker with new
 //! labelled points, as a CoTracker3 server would be reinitialised.
@@ -24,10 +28,14 @@ use gam_core::Intrinsics;
 use zenoh::Session;
 
 use crate::action::{GoalContext, Skill};
-use crate::grounder::{Grounder, Prompt};
+use crate::grounder::{Grounder, GroundingInput, Prompt};
 use crate::head::{ActionHead, HeadContext, HeadOutput};
 use crate::observation::{ObservationBuilder, ObservationConfig, ObservationInput};
+use crate::perception::{RobotView, DEFAULT_ROBOT_MARGIN_M};
 use crate::tracker::{LabelledPoint, Tracker};
+
+#[cfg(test)]
+mod e2e_tests;
 
 /// Makes a fresh action head for each goal.
 pub type HeadFactory = Box<dyn Fn() -> Box<dyn ActionHead> + Send + Sync>;
@@ -53,6 +61,9 @@ pub struct TrackerSlot {
     tracker: Box<dyn Tracker>,
     /// The frame sequence number and labels of the last reinit.
     reinit: Option<(u64, Vec<String>)>,
+    /// The robot model, for the self-filter of reinits through the tracker service (set
+    /// by [`GamSkill::new`]).
+    robot: Option<RobotModel>,
 }
 
 impl std::fmt::Debug for TrackerSlot {
@@ -63,7 +74,7 @@ impl std::fmt::Debug for TrackerSlot {
 
 impl TrackerSlot {
     pub fn new(tracker: Box<dyn Tracker>) -> Arc<Mutex<Self>> {
-        Arc::new(Mutex::new(Self { tracker, reinit: None }))
+        Arc::new(Mutex::new(Self { tracker, reinit: None, robot: None }))
     }
 
     pub fn name(&self) -> String {
@@ -107,6 +118,9 @@ impl GamSkill {
         config: GamConfig,
     ) -> Result<Self, gam_core::bus::BusError> {
         let frame = world.frame(false).await?;
+        if let Ok(mut slot) = tracker.lock() {
+            slot.robot = Some(robot.clone());
+        }
         Ok(Self { world, grounder, tracker, head, robot, config, intrinsics: frame.header.intrinsics })
     }
 
@@ -121,7 +135,7 @@ impl GamSkill {
 
     /// Reinitialises the tracker from the goal's points unless it was just reinitialised
     /// on the goal's frame with the goal's roles (through the tracker service).
-    fn prepare_tracker(&self, goal: &SkillGoal, frame: &Frame) -> Result<(), String> {
+    fn prepare_tracker(&self, goal: &SkillGoal, frame: &Frame, robot: &Arc<RobotView>) -> Result<(), String> {
         let mut slot = self.tracker.lock().map_err(|_| "tracker poisoned".to_string())?;
         let roles: Vec<String> = Self::slots(goal).iter().map(|t| t.role.clone()).collect();
         let goal_seq = goal.targets.first().and_then(|t| t.frame.seq);
@@ -142,6 +156,7 @@ impl GamSkill {
                 points.push(LabelledPoint::new(t.role.clone(), p.x_px, p.y_px));
             }
         }
+        slot.tracker.set_robot_view(Some(robot.clone()));
         slot.tracker.reinit(frame, &points).map_err(|e| e.to_string())?;
         slot.reinit = Some((frame.header.seq, roles));
         Ok(())
@@ -182,8 +197,10 @@ impl Skill for GamSkill {
 
     async fn run(&self, goal: SkillGoal, ctx: GoalContext) -> SkillResult {
         let started = Instant::now();
+        self.grounder.begin_goal();
         let mut head = (self.head)();
         let mut builder = ObservationBuilder::new(self.config.observation.clone(), self.robot.clone());
+        let mut self_filter = self.robot.clone();
         let with_instance = self.needs_instance_ids();
         let slots: Vec<(String, String)> =
             Self::slots(&goal).iter().map(|t| (t.role.clone(), t.label.clone())).collect();
@@ -212,9 +229,23 @@ impl Skill for GamSkill {
                 Ok(f) => f,
                 Err(e) => return internal(&goal, chunk, started, format!("reading a frame: {e}")),
             };
+            // The state before grounding: the robot's own pixels for the tracker and the
+            // grounder, and the state-history token.
+            let state = match self.world.state().await {
+                Ok(s) => s,
+                Err(e) => return internal(&goal, chunk, started, format!("reading the robot state: {e}")),
+            };
+            let camera = frame.camera();
+            let robot_view = Arc::new(RobotView::compute(
+                &mut self_filter,
+                &camera,
+                &state.q_rad,
+                state.gripper_width_m,
+                DEFAULT_ROBOT_MARGIN_M,
+            ));
             let tracked = {
                 if chunk == 0 {
-                    if let Err(e) = self.prepare_tracker(&goal, &frame) {
+                    if let Err(e) = self.prepare_tracker(&goal, &frame, &robot_view) {
                         return internal(&goal, chunk, started, format!("tracker reinit: {e}"));
                     }
                 }
@@ -222,7 +253,12 @@ impl Skill for GamSkill {
                     return internal(&goal, chunk, started, "tracker poisoned");
                 };
                 let same_frame = slot.reinit.as_ref().is_some_and(|(seq, _)| *seq == frame.header.seq);
-                let r = if same_frame { Ok(slot.tracker.points()) } else { slot.tracker.update(&frame) };
+                let r = if same_frame {
+                    Ok(slot.tracker.points())
+                } else {
+                    slot.tracker.set_robot_view(Some(robot_view.clone()));
+                    slot.tracker.update(&frame)
+                };
                 match r {
                     Ok(t) => t,
                     Err(e) => return internal(&goal, chunk, started, format!("tracker update: {e}")),
@@ -238,15 +274,11 @@ impl Skill for GamSkill {
                     box_2d: if chunk == 0 { *b } else { None },
                 })
                 .collect();
-            let grounding = match self.grounder.ground(&frame, &prompts).await {
+            let input = GroundingInput { frame: &frame, prompts: &prompts, robot: Some(&*robot_view) };
+            let grounding = match self.grounder.ground_with(input).await {
                 Ok(g) => g,
                 Err(e) => return internal(&goal, chunk, started, format!("grounding: {e}")),
             };
-            let state = match self.world.state().await {
-                Ok(s) => s,
-                Err(e) => return internal(&goal, chunk, started, format!("reading the robot state: {e}")),
-            };
-            let camera = frame.camera();
             let obs = match builder.build(&ObservationInput {
                 camera: &camera,
                 depth: &grounding.depth,
@@ -387,7 +419,27 @@ async fn reinit(
     }
     let points: Vec<LabelledPoint> =
         req.points.iter().map(|p| LabelledPoint::new(p.label.clone(), p.point.x_px, p.point.y_px)).collect();
+    // The robot's own pixels on this frame, when the skill has told the slot its model.
+    let model = slot.lock().map_err(|_| ErrorReply::new(ErrorCode::Internal, "tracker poisoned", None))?.robot.clone();
+    let view = match model {
+        Some(mut robot) => {
+            let state = world
+                .state()
+                .await
+                .map_err(|e| ErrorReply::new(ErrorCode::Internal, format!("reading the robot state: {e}"), None))?;
+            let camera = frame.camera();
+            Some(Arc::new(RobotView::compute(
+                &mut robot,
+                &camera,
+                &state.q_rad,
+                state.gripper_width_m,
+                DEFAULT_ROBOT_MARGIN_M,
+            )))
+        }
+        None => None,
+    };
     let mut s = slot.lock().map_err(|_| ErrorReply::new(ErrorCode::Internal, "tracker poisoned", None))?;
+    s.tracker.set_robot_view(view);
     s.tracker
         .reinit(&frame, &points)
         .map_err(|e| ErrorReply::new(ErrorCode::BadRequest, e.to_string(), Some("points".into())))?;

@@ -5,8 +5,18 @@
 //! - [`SimTruthGrounder`] (`sim-truth`): the instance id under the prompt points, the
 //!   object's true box from the world's `sim/truth`, with configurable, seeded noise on
 //!   boxes and depth. A prompt on no object yields an ungrounded slot, never a guess.
+//! - [`VisionGrounder`] (`vision`): from the RGB frame, the depth map and the robot's
+//!   joint state alone (no instance ids, no truth): seeded region growing with colour and
+//!   depth continuity, table plane and robot pixels removed, then a 2D box and an
+//!   oriented 3D box fitted to the back-projected segment (see [`vision`]).
 //! - [`RemoteGrounder`] (`remote=<key>`): a WildDet3D-style service over zenoh
 //!   (`<key>`, PROTOCOL.md "Grounder").
+//!
+//! Callers that know the robot's joint state call [`Grounder::ground_with`] with a
+//! [`GroundingInput`] carrying a [`RobotView`] (self-filter mask, TCP) for the frame;
+//! [`Grounder::ground`] is the same without it.
+
+pub mod vision;
 
 use std::sync::Mutex;
 use std::time::Duration;
@@ -23,6 +33,9 @@ use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
 
 use crate::observation::{FeatureMap, GroundedObject};
+use crate::perception::RobotView;
+
+pub use vision::{VisionConfig, VisionGrounder};
 
 /// One object to ground: its role, label and prompt.
 #[derive(Debug, Clone, PartialEq)]
@@ -50,8 +63,18 @@ pub enum GrounderError {
     NeedsInstanceIds { grounder: String },
     #[error("grounder `{grounder}`: {message}")]
     Backend { grounder: String, message: String },
-    #[error("unknown grounder `{0}` (known: sim-truth, remote=<key>)")]
+    #[error("unknown grounder `{0}` (known: sim-truth, vision, remote=<key>)")]
     Unknown(String),
+}
+
+/// Everything a grounder is given for one frame.
+#[derive(Debug, Clone, Copy)]
+pub struct GroundingInput<'a> {
+    pub frame: &'a Frame,
+    pub prompts: &'a [Prompt],
+    /// What the caller knows of the robot on this frame (its pixels from the joint state,
+    /// the TCP); grounders that read pixels leave the robot's out.
+    pub robot: Option<&'a RobotView>,
 }
 
 /// Grounds prompts on a frame.
@@ -63,6 +86,15 @@ pub trait Grounder: Send + Sync {
         false
     }
     async fn ground(&self, frame: &Frame, prompts: &[Prompt]) -> Result<Grounding, GrounderError>;
+
+    /// Grounds with what the caller knows of the robot; the default ignores the robot
+    /// and calls [`Grounder::ground`].
+    async fn ground_with(&self, input: GroundingInput<'_>) -> Result<Grounding, GrounderError> {
+        self.ground(input.frame, input.prompts).await
+    }
+
+    /// A new goal starts: forget whatever was kept about the previous goal's targets.
+    fn begin_goal(&self) {}
 }
 
 /// Side of the square pixel block pooled into one feature cell.

@@ -6,10 +6,16 @@
 //! detection tokens, state-history token); an action head maps it to a chunk of
 //! absolute joint-position targets. The skill protocol (goal, feedback, result, cancel)
 //! serves any [`Skill`](crate) over zenoh.
+//!
+//! [`perception`] holds what the pixel-based components share: the robot self-filter
+//! (its pixels from the joint state), the table plane, a shading-robust colour, region
+//! growing and the oriented box fit used by the `vision` grounder and the `segment`
+//! tracker.
 
 pub mod action;
 pub mod gam;
 pub mod grounder;
 pub mod head;
 pub mod observation;
+pub mod perception;
 pub mod tracker;

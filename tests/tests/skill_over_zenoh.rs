@@ -155,7 +155,7 @@ async fn goal_cancel_failures_and_bad_goals() {
             .collect(),
     };
     let t = Duration::from_secs(10);
-    let key = rig.keys.tracker_reinit("lk");
+    let key = rig.keys.tracker_reinit("segment");
     let ack: gam_core::skill_wire::TrackerAck = bus::query_json(
         &rig.session,
         &key,
@@ -164,7 +164,7 @@ async fn goal_cancel_failures_and_bad_goals() {
     )
     .await
     .unwrap();
-    assert_eq!((ack.tracker.as_str(), ack.points, ack.frame_seq), ("lk", 2, frame.header.seq));
+    assert_eq!((ack.tracker.as_str(), ack.points, ack.frame_seq), ("segment", 2, frame.header.seq));
     match bus::query_json::<_, gam_core::skill_wire::TrackerAck>(
         &rig.session,
         &key,
@@ -243,7 +243,7 @@ async fn goal_cancel_failures_and_bad_goals() {
 
 #[tokio::test(flavor = "multi_thread")]
 async fn a_box_5cm_off_misses_the_grasp() {
-    let rig = rig("test/offset", &["--box-offset-m", "0.05,0,0"]).await;
+    let rig = rig("test/offset", &["--grounder", "sim-truth", "--box-offset-m", "0.05,0,0"]).await;
     let (obj, dest) = block_and_bowl(&rig, "block_yellow", "bowl_green").await;
     let r = rig.skill.run(&goal("o1", "place the object in the bowl", vec![obj, dest]), |_| {}).await.unwrap();
     assert_eq!((r.outcome, r.cause), (Outcome::Failed, Some(FailureCause::GraspMissed)), "{r:?}");

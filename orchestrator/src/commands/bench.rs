@@ -311,3 +311,90 @@ pub fn planner(args: PlannerArgs) -> Result<()> {
     );
     Ok(())
 }
+
+#[derive(Debug, clap::Args)]
+pub struct GrounderArgs {
+    /// Groundings to time.
+    #[arg(long, default_value_t = 50)]
+    pub iterations: usize,
+}
+
+/// Times the vision grounder on the first ID and OOD trial of each paper task: the
+/// vision planner's points for the first step (object and destination) are the prompts,
+/// with the robot view (self-filter) computed from the joint state.
+#[allow(clippy::print_stdout)]
+pub fn grounder(args: GrounderArgs) -> Result<()> {
+    use gam_planners::vision::VisionPlanner;
+    use gam_planners::{ContextFrame, SelectRequest};
+    use gam_skills::grounder::{Prompt, VisionGrounder};
+    use gam_skills::perception::{RobotView, DEFAULT_ROBOT_MARGIN_M};
+    anyhow::ensure!(args.iterations > 0, "--iterations must be at least 1");
+    let mut robot = gam_core::robot::RobotModel::panda()?;
+    let mut all = Vec::new();
+    for task in ["sort_into_bowls", "clear_the_table", "uncover_rgb", "restore_layout"] {
+        for variant in [gam_scenarios::Variant::Id, gam_scenarios::Variant::Ood] {
+            let (trial, start, mut now, world) = scenario_frames(task, variant)?;
+            now.instance = None;
+            let objects: Vec<gam_core::planner_wire::ObjectDescription> = trial
+                .objects
+                .iter()
+                .filter(|o| !o.distractor)
+                .map(|o| gam_core::planner_wire::ObjectDescription {
+                    id: o.id.clone(),
+                    kind: o.kind,
+                    color: o.color.clone(),
+                    size_m: o.size_m,
+                })
+                .collect();
+            let step = &trial.steps[0];
+            let request = SelectRequest {
+                step: &step.id,
+                instruction: &trial.instruction,
+                queries: &step.targets,
+                frame: &now,
+                context: vec![ContextFrame { label: "start", stamp_s: 0.0, frame: &start }],
+                objects: &objects,
+            };
+            let answer = VisionPlanner::new().select_now(&request)?;
+            let prompts: Vec<Prompt> = answer
+                .selections
+                .iter()
+                .filter(|s| !s.none)
+                .map(|s| Prompt { role: s.role.clone(), label: s.role.clone(), points: s.points.clone(), box_2d: None })
+                .collect();
+            anyhow::ensure!(!prompts.is_empty(), "{task} {}: the planner selected nothing", variant.as_str());
+            let state = world.state();
+            let camera = now.camera();
+            let mut ms = Vec::new();
+            let mut grounded = 0;
+            for i in 0..args.iterations + 3 {
+                let t = Instant::now();
+                let view = RobotView::compute(
+                    &mut robot,
+                    &camera,
+                    &state.q_rad,
+                    state.gripper_width_m,
+                    DEFAULT_ROBOT_MARGIN_M,
+                );
+                let grounder = VisionGrounder::default();
+                let g = grounder.ground_frame(&now, &prompts, Some(&view))?;
+                let dt = t.elapsed().as_secs_f64() * 1e3;
+                grounded = g.objects.iter().filter(|o| o.is_some()).count();
+                std::hint::black_box(&g);
+                if i >= 3 {
+                    ms.push(dt);
+                }
+            }
+            let (p50, p90, _) = summary(ms.clone());
+            all.extend(ms);
+            println!(
+                "vision grounder, {task} {}: {} prompts ({grounded} grounded), robot view included: median {p50:.2} ms, p90 {p90:.2} ms",
+                variant.as_str(),
+                prompts.len()
+            );
+        }
+    }
+    let (p50, p90, _) = summary(all);
+    println!("vision grounding over all, 640x480 on one thread: median {p50:.2} ms, p90 {p90:.2} ms (target < 20 ms)");
+    Ok(())
+}

@@ -24,8 +24,9 @@ use super::serve::SkillComponents;
 /// Options shared by `run` and `eval`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct RunOptions {
-    /// Planner: `oracle`, `amnesic`, or a registered name (`NAME=ARG`).
-    #[arg(long, default_value = "oracle")]
+    /// Planner: `vision` (pixels), `oracle` (simulator truth), `amnesic`, `replay=DIR`,
+    /// or a registered name (`NAME=ARG`).
+    #[arg(long, default_value = "vision")]
     pub planner: String,
     /// Evaluator: `sim` (world truth) or `operator` (a person labels each step).
     #[arg(long, default_value = "sim")]

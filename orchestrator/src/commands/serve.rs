@@ -53,11 +53,13 @@ pub fn world(args: WorldArgs) -> Result<()> {
 /// Which grounder, tracker and head the skill runs, and its noise.
 #[derive(Debug, Clone, clap::Args)]
 pub struct SkillComponents {
-    /// Grounder: `sim-truth`, or `remote=<key>` for a WildDet3D-style service.
-    #[arg(long, default_value = "sim-truth")]
+    /// Grounder: `vision` (pixels and depth), `sim-truth` (simulator truth), or
+    /// `remote=<key>` for a WildDet3D-style service.
+    #[arg(long, default_value = "vision")]
     pub grounder: String,
-    /// Point tracker: `lk` (pixels) or `sim-truth`.
-    #[arg(long, default_value = "lk")]
+    /// Point tracker: `segment` (colour segments, robot self-filtered), `lk` (Lucas-Kanade
+    /// on pixels) or `sim-truth`.
+    #[arg(long, default_value = gam_skills::tracker::DEFAULT_TRACKER)]
     pub tracker: String,
     /// Action head: `expert`.
     #[arg(long, default_value = "expert")]
@@ -97,6 +99,7 @@ pub async fn start_gam_skill(
     let world = WorldClient::new(session.clone(), keys.clone(), "front");
     world.wait_alive(std::time::Duration::from_secs(30)).await.context("waiting for the world (robot) to be alive")?;
     let grounder: Arc<dyn Grounder> = match c.grounder.as_str() {
+        gam_skills::grounder::VisionGrounder::NAME => Arc::new(gam_skills::grounder::VisionGrounder::default()),
         "sim-truth" => Arc::new(SimTruthGrounder::new(
             world.clone(),
             GroundingNoise {
@@ -108,7 +111,7 @@ pub async fn start_gam_skill(
         )),
         other => match other.strip_prefix("remote=") {
             Some(key) => Arc::new(RemoteGrounder::new(session.clone(), key, std::time::Duration::from_secs(10))),
-            None => anyhow::bail!("unknown grounder `{other}` (known: sim-truth, remote=<key>)"),
+            None => anyhow::bail!("unknown grounder `{other}` (known: vision, sim-truth, remote=<key>)"),
         },
     };
     let tracker = gam_skills::gam::TrackerSlot::new(gam_skills::tracker::by_name(&c.tracker)?);

@@ -3,25 +3,39 @@
 //! lost.
 //!
 //! This module owns the [`Tracker`] trait, its point and error types, and the built-in
-//! trackers: [`LkTracker`] ("lk"), a pyramidal Lucas-Kanade tracker on the RGB pixels,
-//! and [`SimTruthTracker`] ("sim-truth"), which follows the simulator's instance ids, for
+//! trackers: [`SegmentTracker`] ("segment", the default), which follows the object
+//! under each point as a colour-and-depth segment (it keeps an object carried by the
+//! gripper and partly covered by the fingers, and loses it honestly when it is gone),
+//! [`LkTracker`] ("lk"), a pyramidal Lucas-Kanade tracker on the RGB pixels, and
+//! [`SimTruthTracker`] ("sim-truth"), which follows the simulator's instance ids, for
 //! ablations. [`by_name`] builds one from its name. Reinit replaces all tracks of a
-//! tracker with new labelled points (DESIGN.md §5).
+//! tracker with new labelled points (DESIGN.md §5). A caller that knows the robot's
+//! joint state hands the tracker a [`RobotView`] for the next frame
+//! ([`Tracker::set_robot_view`]) so that it leaves the robot's pixels out.
 
 mod lk;
+mod segment;
 mod sim_truth;
 #[cfg(test)]
 mod test_frames;
 
 pub use lk::{LkConfig, LkTracker};
+pub use segment::{SegmentConfig, SegmentTracker};
 pub use sim_truth::SimTruthTracker;
+
+use std::sync::Arc;
 
 use gam_core::wire::Frame;
 use gam_core::PixelPoint;
 use serde::{Deserialize, Serialize};
 
-/// The names [`by_name`] knows.
-pub const KNOWN_TRACKERS: [&str; 2] = [LkTracker::NAME, SimTruthTracker::NAME];
+use crate::perception::RobotView;
+
+/// The names [`by_name`] knows; the first is the default.
+pub const KNOWN_TRACKERS: [&str; 3] = [SegmentTracker::NAME, LkTracker::NAME, SimTruthTracker::NAME];
+
+/// The tracker the skill uses unless told otherwise.
+pub const DEFAULT_TRACKER: &str = SegmentTracker::NAME;
 
 /// A point given to a tracker, with the target role it belongs to (the wire type of
 /// `tracker/<name>/reinit`).
@@ -41,6 +55,9 @@ pub struct TrackedPoint {
     /// gray-level difference (0..255) of the window after alignment, from the latest
     /// update that measured it (0 at reinit). "sim-truth": pixels between the predicted
     /// position and the instance pixel used (0 when the prediction lies on the instance).
+    /// "segment": for object points the share of the reference segment not matched,
+    /// percent; for points on the table the depth change there, millimetres (at most
+    /// 1000).
     pub error: f32,
 }
 
@@ -117,11 +134,19 @@ pub trait Tracker: Send {
 
     /// The current tracks without a new frame (empty before the first reinit).
     fn points(&self) -> Vec<TrackedPoint>;
+
+    /// What is known of the robot on the frame of the next [`Tracker::reinit`] or
+    /// [`Tracker::update`] (its pixels from the joint state, the TCP, the gripper); that
+    /// call uses it and drops it. Trackers that do not use it ignore it (the default).
+    fn set_robot_view(&mut self, view: Option<Arc<RobotView>>) {
+        let _ = view;
+    }
 }
 
-/// A tracker with its default configuration, by name: "lk" or "sim-truth".
+/// A tracker with its default configuration, by name: "segment", "lk" or "sim-truth".
 pub fn by_name(name: &str) -> Result<Box<dyn Tracker>, TrackerError> {
     match name {
+        SegmentTracker::NAME => Ok(Box::new(SegmentTracker::default())),
         LkTracker::NAME => Ok(Box::new(LkTracker::new(LkConfig::default()))),
         SimTruthTracker::NAME => Ok(Box::new(SimTruthTracker::new())),
         _ => Err(TrackerError::UnknownTracker { name: name.to_string(), known: KNOWN_TRACKERS.join(", ") }),

@@ -1,0 +1,30 @@
+//! Perception from pixels and depth alone, shared by the vision grounder
+//! ([`crate::grounder::VisionGrounder`]) and the segment tracker
+//! ([`crate::tracker::SegmentTracker`]); neither reads the frame's instance ids.
+//!
+//! - [`robot`]: robot self-filtering. [`robot_mask`] / [`RobotView::compute`] pose the
+//!   robot's URDF primitives at the joint state, inflate them by a margin (about two
+//!   pixels: the dilation) and ray-cast them with the camera calibration; a pixel whose
+//!   ray hits the robot and whose depth is not clearly in front of that hit is the
+//!   robot's (an object between the camera and a link keeps its pixels).
+//! - [`segment`]: the per-frame pixel view ([`FrameView`]: base-frame points, the table
+//!   plane fitted to the lowest large horizontal surface, heights above it, a colour that
+//!   survives shading, light colour and saturation ([`ShadedColor`]: CIELAB chroma of
+//!   the white-balanced pixel at a fixed brightness, its lightness weighted low)), and
+//!   seeded region growing ([`grow`]) with colour and depth continuity, bounded in radius
+//!   and size, leaving out table and robot and optionally everything inside or outside a
+//!   sphere (the hand and what it holds).
+//! - [`fit`]: oriented 3D boxes from segment points ([`fit_box`]): MAD outlier
+//!   rejection, minimum-area rectangle of the footprint (rotating calipers on the convex
+//!   hull), height from the table (or the lowest visible point of an object in the air)
+//!   to the visible top.
+
+pub mod fit;
+pub mod robot;
+pub mod segment;
+#[cfg(test)]
+pub(crate) mod test_scenes;
+
+pub use fit::{fit_box, FitParams, Support};
+pub use robot::{robot_mask, RobotMask, RobotView, DEFAULT_ROBOT_MARGIN_M};
+pub use segment::{grow, ColorSpace, FrameView, GrowParams, Scratch, Segment, ShadedColor, TablePlane};
