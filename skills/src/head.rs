@@ -140,6 +140,24 @@ pub struct ExpertHead {
     commanded: bool,
     /// Where the retreat ends, fixed when it starts.
     retreat_to: Option<Isometry3<f64>>,
+    /// The destination box carried to: a new grounding replaces it only when it is the
+    /// same thing (footprint within [`DEST_SIZE_RATIO`]), so that a grounding of what lies
+    /// inside a container does not turn the goal into a smaller, lower box half-way.
+    dest: Option<OrientedBox3>,
+}
+
+/// How much a destination's footprint may change between queries and still be the same
+/// destination (ratio of the larger to the smaller side, per axis).
+const DEST_SIZE_RATIO: f64 = 1.5;
+
+/// Whether `b` has about the footprint of `a` (same sides up to [`DEST_SIZE_RATIO`],
+/// either way round).
+fn same_footprint(a: &OrientedBox3, b: &OrientedBox3) -> bool {
+    let (ea, eb) = (a.extents(), b.extents());
+    let ratio = |x: f64, y: f64| x.max(y) / x.min(y).max(1e-6);
+    let (a0, a1) = (ea.x.max(ea.y), ea.x.min(ea.y));
+    let (b0, b1) = (eb.x.max(eb.y), eb.x.min(eb.y));
+    ratio(a0, b0) <= DEST_SIZE_RATIO && ratio(a1, b1) <= DEST_SIZE_RATIO
 }
 
 impl ExpertHead {
@@ -153,6 +171,7 @@ impl ExpertHead {
             grasped: None,
             commanded: false,
             retreat_to: None,
+            dest: None,
         }
     }
 
@@ -247,7 +266,15 @@ impl ActionHead for ExpertHead {
         }
         let open = self.robot.max_gripper_width_m();
         let tcp = self.robot.tcp_pose(&ctx.q_rad);
-        let half_h = 0.5 * object.extents().z;
+        // Once grasped, the object's size is what it was at the grasp: while carried, the
+        // grounded box of its visible part (fingers in front, the destination behind) is
+        // not a measure of its height.
+        let half_h = match (self.phase, self.grasped) {
+            (Phase::Lift | Phase::Transfer | Phase::Place | Phase::Release | Phase::Retreat, Some(g)) => {
+                0.5 * g.extents().z
+            }
+            _ => 0.5 * object.extents().z,
+        };
         for _ in 0..12 {
             let c = object.center();
             match self.phase {
@@ -325,10 +352,15 @@ impl ActionHead for ExpertHead {
                             )
                         }
                         _ => {
-                            let Some(dest) = self.last.get(1).copied().flatten() else {
+                            let Some(seen) = self.last.get(1).copied().flatten() else {
                                 self.phase = Phase::Done;
                                 continue;
                             };
+                            let dest = match self.dest {
+                                Some(kept) if !same_footprint(&kept, &seen) => kept,
+                                _ => seen,
+                            };
+                            self.dest = Some(dest);
                             let d = dest.center();
                             let dest_top = d.z + 0.5 * dest.extents().z;
                             let above = if self.phase == Phase::Transfer {
