@@ -157,6 +157,65 @@ pub fn nearest_named<'a>(lab: &LabColor, names: &[&'a str], l_weight: f32) -> Op
         .min_by(|a, b| a.1.total_cmp(&b.1))
 }
 
+/// The light colour of a black body at `kelvin`, normalized so green is 1 (Tanner
+/// Helland's fit, good to a few percent between 1000 K and 40000 K): what the scenarios'
+/// OOD lighting multiplies surface colours by.
+pub fn kelvin_rgb(kelvin: f64) -> [f64; 3] {
+    let t = kelvin / 100.0;
+    let r = if t <= 66.0 { 255.0 } else { 329.698_727_446 * (t - 60.0).powf(-0.133_204_759_2) };
+    let g = if t <= 66.0 {
+        99.470_802_586_1 * t.ln() - 161.119_568_166_1
+    } else {
+        288.122_169_528_3 * (t - 60.0).powf(-0.075_514_849_2)
+    };
+    let b = if t >= 66.0 {
+        255.0
+    } else if t <= 19.0 {
+        0.0
+    } else {
+        138.517_731_223_1 * (t - 10.0).ln() - 305.044_792_730_7
+    };
+    let [r, g, b] = [r, g, b].map(|v: f64| v.clamp(0.0, 255.0));
+    let g = g.max(1.0);
+    [r / g, 1.0, b / g]
+}
+
+/// sRGB (8 bit) to hue (degrees), saturation and value (0..1).
+pub fn rgb_to_hsv(c: [u8; 3]) -> (f64, f64, f64) {
+    let [r, g, b] = c.map(|v| f64::from(v) / 255.0);
+    let max = r.max(g).max(b);
+    let min = r.min(g).min(b);
+    let d = max - min;
+    let h = if d < 1e-9 {
+        0.0
+    } else if max == r {
+        60.0 * (((g - b) / d).rem_euclid(6.0))
+    } else if max == g {
+        60.0 * ((b - r) / d + 2.0)
+    } else {
+        60.0 * ((r - g) / d + 4.0)
+    };
+    let s = if max > 0.0 { d / max } else { 0.0 };
+    (h, s, max)
+}
+
+/// Hue (degrees), saturation and value (0..1) to sRGB (8 bit).
+pub fn hsv_to_rgb(h: f64, s: f64, v: f64) -> [u8; 3] {
+    let c = v * s;
+    let hp = h.rem_euclid(360.0) / 60.0;
+    let x = c * (1.0 - (hp % 2.0 - 1.0).abs());
+    let (r, g, b) = match hp as u32 {
+        0 => (c, x, 0.0),
+        1 => (x, c, 0.0),
+        2 => (0.0, c, x),
+        3 => (0.0, x, c),
+        4 => (x, 0.0, c),
+        _ => (c, 0.0, x),
+    };
+    let m = v - c;
+    [r, g, b].map(|u| ((u + m) * 255.0).round().clamp(0.0, 255.0) as u8)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

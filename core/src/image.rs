@@ -102,6 +102,35 @@ impl InstanceImage {
     pub fn get(&self, col: u32, row: u32) -> u16 {
         self.data[self.index(col, row)]
     }
+
+    /// The pixel of instance `id` nearest to the centroid of its mask (on the mask even
+    /// when the centroid is not, as for an L shape), as `(col, row)`; `None` when the
+    /// instance has no pixel.
+    pub fn visible_pixel(&self, id: u16) -> Option<(u32, u32)> {
+        let w = self.width_px as usize;
+        let (mut sx, mut sy, mut n) = (0.0, 0.0, 0usize);
+        for (i, &v) in self.data.iter().enumerate() {
+            if v == id {
+                sx += (i % w) as f64;
+                sy += (i / w) as f64;
+                n += 1;
+            }
+        }
+        if n == 0 {
+            return None;
+        }
+        let (cx, cy) = (sx / n as f64, sy / n as f64);
+        let mut best: Option<(f64, usize)> = None;
+        for (i, &v) in self.data.iter().enumerate() {
+            if v == id {
+                let d = ((i % w) as f64 - cx).hypot((i / w) as f64 - cy);
+                if best.is_none_or(|b| d < b.0) {
+                    best = Some((d, i));
+                }
+            }
+        }
+        best.map(|(_, i)| ((i % w) as u32, (i / w) as u32))
+    }
 }
 
 #[cfg(test)]

@@ -113,13 +113,7 @@ pub async fn run_episode(trial: &Trial, c: &mut Components, trace: &mut dyn Trac
         trace.line(&format!("planner: {e}"));
     }
     apply_events(c, trial, &EventTime::AfterStart, &mut memory, "start").await?;
-    // What the task designer describes: the task's objects, not the OOD distractors.
-    let objects: Vec<ObjectDescription> = trial
-        .objects
-        .iter()
-        .filter(|o| !o.distractor)
-        .map(|o| ObjectDescription { id: o.id.clone(), kind: o.kind, color: o.color.clone(), size_m: o.size_m })
-        .collect();
+    let objects = trial.object_descriptions();
     let mut lines: Vec<StepLine> = Vec::new();
     let mut done_steps: Vec<(String, bool)> = Vec::new();
     let mut aborted = false;

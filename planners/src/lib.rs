@@ -146,29 +146,7 @@ impl Registry {
 /// The visible pixel of an instance nearest to its mask's centroid.
 pub fn visible_point(frame: &Frame, instance_id: u16) -> Option<PixelPoint> {
     let inst = frame.instance.as_ref()?;
-    let w = inst.width_px as usize;
-    let (mut sx, mut sy, mut n) = (0.0, 0.0, 0usize);
-    for (i, &id) in inst.data.iter().enumerate() {
-        if id == instance_id {
-            sx += (i % w) as f64;
-            sy += (i / w) as f64;
-            n += 1;
-        }
-    }
-    if n == 0 {
-        return None;
-    }
-    let (cx, cy) = (sx / n as f64, sy / n as f64);
-    let mut best: Option<(f64, usize)> = None;
-    for (i, &id) in inst.data.iter().enumerate() {
-        if id == instance_id {
-            let d = ((i % w) as f64 - cx).hypot((i / w) as f64 - cy);
-            if best.is_none_or(|b| d < b.0) {
-                best = Some((d, i));
-            }
-        }
-    }
-    best.map(|(_, i)| PixelPoint::new((i % w) as f64, (i / w) as f64))
+    inst.visible_pixel(instance_id).map(|(c, r)| PixelPoint::new(f64::from(c), f64::from(r)))
 }
 
 /// Selects from simulator truth (see the crate docs).

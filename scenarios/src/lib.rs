@@ -11,6 +11,8 @@
 pub mod schema;
 mod variants;
 
+pub use variants::ood_appearance;
+
 use std::collections::BTreeSet;
 use std::path::Path;
 
@@ -472,6 +474,21 @@ impl Trial {
     /// Scored steps per trial.
     pub fn steps_total(&self) -> u32 {
         self.steps.iter().map(Step::scored_count).sum()
+    }
+
+    /// What the task designer tells a planner about the objects, in words: the task's
+    /// objects (kind, colour name, size), not the OOD distractors.
+    pub fn object_descriptions(&self) -> Vec<gam_core::planner_wire::ObjectDescription> {
+        self.objects
+            .iter()
+            .filter(|o| !o.distractor)
+            .map(|o| gam_core::planner_wire::ObjectDescription {
+                id: o.id.clone(),
+                kind: o.kind,
+                color: o.color.clone(),
+                size_m: o.size_m,
+            })
+            .collect()
     }
 }
 

@@ -1,11 +1,12 @@
 //! Drawing a trial from a scenario and a seed: the layout (ID and OOD), and for OOD the
 //! background, lighting, object instances, hue shifts and distractors.
 
+use gam_core::color::{hsv_to_rgb, kelvin_rgb, rgb_to_hsv};
 use gam_core::wire::{Appearance, Cover, ObjectKind, ObjectMove, ObjectSpec, SceneSpec, SimEvent, Surface};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use crate::schema::{EventKind, ObjectDecl, SuccessDecl, When};
+use crate::schema::{EventKind, ObjectDecl, OodDecl, SuccessDecl, When};
 use crate::{
     color_rgb, EventTime, ObjectInfo, Scenario, ScenarioError, Step, Success, TargetQuery, Trial, TrialEvent, Variant,
 };
@@ -15,62 +16,6 @@ fn footprint_radius(kind: ObjectKind, size: &[f64; 3]) -> f64 {
         ObjectKind::Block | ObjectKind::Bin => 0.5 * size[0].hypot(size[1]),
         _ => 0.5 * size[0],
     }
-}
-
-fn rgb_to_hsv(c: [u8; 3]) -> (f64, f64, f64) {
-    let [r, g, b] = c.map(|v| f64::from(v) / 255.0);
-    let max = r.max(g).max(b);
-    let min = r.min(g).min(b);
-    let d = max - min;
-    let h = if d < 1e-9 {
-        0.0
-    } else if max == r {
-        60.0 * (((g - b) / d).rem_euclid(6.0))
-    } else if max == g {
-        60.0 * ((b - r) / d + 2.0)
-    } else {
-        60.0 * ((r - g) / d + 4.0)
-    };
-    let s = if max > 0.0 { d / max } else { 0.0 };
-    (h, s, max)
-}
-
-fn hsv_to_rgb(h: f64, s: f64, v: f64) -> [u8; 3] {
-    let c = v * s;
-    let hp = h.rem_euclid(360.0) / 60.0;
-    let x = c * (1.0 - (hp % 2.0 - 1.0).abs());
-    let (r, g, b) = match hp as u32 {
-        0 => (c, x, 0.0),
-        1 => (x, c, 0.0),
-        2 => (0.0, c, x),
-        3 => (0.0, x, c),
-        4 => (x, 0.0, c),
-        _ => (c, 0.0, x),
-    };
-    let m = v - c;
-    [r, g, b].map(|u| ((u + m) * 255.0).round().clamp(0.0, 255.0) as u8)
-}
-
-/// The light colour of a black body at `kelvin`, normalized so green is 1
-/// (Tanner Helland's fit, good to a few percent between 1000 K and 40000 K).
-fn kelvin_rgb(kelvin: f64) -> [f64; 3] {
-    let t = kelvin / 100.0;
-    let r = if t <= 66.0 { 255.0 } else { 329.698_727_446 * (t - 60.0).powf(-0.133_204_759_2) };
-    let g = if t <= 66.0 {
-        99.470_802_586_1 * t.ln() - 161.119_568_166_1
-    } else {
-        288.122_169_528_3 * (t - 60.0).powf(-0.075_514_849_2)
-    };
-    let b = if t >= 66.0 {
-        255.0
-    } else if t <= 19.0 {
-        0.0
-    } else {
-        138.517_731_223_1 * (t - 10.0).ln() - 305.044_792_730_7
-    };
-    let [r, g, b] = [r, g, b].map(|v: f64| v.clamp(0.0, 255.0));
-    let g = g.max(1.0);
-    [r / g, 1.0, b / g]
 }
 
 fn surface(rng: &mut ChaCha8Rng, near: &[[u8; 3]]) -> Surface {
@@ -93,6 +38,28 @@ fn surface(rng: &mut ChaCha8Rng, near: &[[u8; 3]]) -> Surface {
         },
         _ => Surface::Noise { rgb_a: a, rgb_b: b, scale_m: rng.gen_range(0.03..0.2), seed: rng.gen() },
     }
+}
+
+/// An OOD look: textured table and background (sometimes near one of `near` colours)
+/// when `ood.backgrounds`, light intensity, ambient, colour temperature and direction in
+/// `ood`'s ranges.
+fn draw_appearance(rng: &mut ChaCha8Rng, ood: &OodDecl, near: &[[u8; 3]]) -> Appearance {
+    let mut appearance = Appearance::default();
+    if ood.backgrounds {
+        appearance.table = surface(rng, near);
+        appearance.background = surface(rng, near);
+    }
+    appearance.light_intensity = rng.gen_range(ood.light_intensity[0]..=ood.light_intensity[1]);
+    appearance.ambient = rng.gen_range(ood.ambient[0]..=ood.ambient[1]);
+    appearance.light_rgb = kelvin_rgb(rng.gen_range(ood.color_temperature_k[0]..=ood.color_temperature_k[1]));
+    appearance.light_direction_base = [rng.gen_range(-0.8..0.8), rng.gen_range(-0.8..0.8), -1.0];
+    appearance
+}
+
+/// An OOD look drawn from `seed` with the default OOD ranges (what a scenario without an
+/// `[variants.ood]` table gets), for perception tests outside this crate.
+pub fn ood_appearance(seed: u64, near: &[[u8; 3]]) -> Appearance {
+    draw_appearance(&mut ChaCha8Rng::seed_from_u64(seed), &OodDecl::default(), near)
 }
 
 /// A place touching-close (4 to 12 mm) to one of the task objects already placed, that
@@ -322,14 +289,7 @@ pub(crate) fn draw(s: &Scenario, variant: Variant, trial: u32, seed: u64) -> Res
             });
             infos.push(ObjectInfo { id, kind, color, size_m: size, distractor: true });
         }
-        if v.backgrounds {
-            appearance.table = surface(&mut rng, &task_colours);
-            appearance.background = surface(&mut rng, &task_colours);
-        }
-        appearance.light_intensity = rng.gen_range(v.light_intensity[0]..=v.light_intensity[1]);
-        appearance.ambient = rng.gen_range(v.ambient[0]..=v.ambient[1]);
-        appearance.light_rgb = kelvin_rgb(rng.gen_range(v.color_temperature_k[0]..=v.color_temperature_k[1]));
-        appearance.light_direction_base = [rng.gen_range(-0.8..0.8), rng.gen_range(-0.8..0.8), -1.0];
+        appearance = draw_appearance(&mut rng, v, &task_colours);
     }
     // Events, resolved with positions drawn now.
     let mut events = Vec::new();

@@ -4,7 +4,6 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-use gam_core::planner_wire::ObjectDescription;
 use gam_core::world_client::WorldClient;
 use gam_core::KeySpace;
 use gam_planners::{ContextFrame, PlannerEnv, Registry, SelectRequest};
@@ -36,12 +35,7 @@ async fn vision_selections_do_not_depend_on_the_truth_queryable() {
         for variant in [Variant::Id, Variant::Ood] {
             let seed = scenario.trial_seed(0, variant, 0);
             let trial = scenario.trial(variant, 0, seed).unwrap();
-            let objects: Vec<ObjectDescription> = trial
-                .objects
-                .iter()
-                .filter(|o| !o.distractor)
-                .map(|o| ObjectDescription { id: o.id.clone(), kind: o.kind, color: o.color.clone(), size_m: o.size_m })
-                .collect();
+            let objects = trial.object_descriptions();
             let mut answers = Vec::new();
             for w in &worlds {
                 w.reset(&trial.scene, trial.seed).await.unwrap();

@@ -256,17 +256,7 @@ pub fn planner(args: PlannerArgs) -> Result<()> {
         for variant in [gam_scenarios::Variant::Id, gam_scenarios::Variant::Ood] {
             let (trial, start, mut now, _) = scenario_frames(task, variant)?;
             now.instance = None;
-            let objects: Vec<gam_core::planner_wire::ObjectDescription> = trial
-                .objects
-                .iter()
-                .filter(|o| !o.distractor)
-                .map(|o| gam_core::planner_wire::ObjectDescription {
-                    id: o.id.clone(),
-                    kind: o.kind,
-                    color: o.color.clone(),
-                    size_m: o.size_m,
-                })
-                .collect();
+            let objects = trial.object_descriptions();
             let step = &trial.steps[0];
             let request = SelectRequest {
                 step: &step.id,
@@ -335,17 +325,7 @@ pub fn grounder(args: GrounderArgs) -> Result<()> {
         for variant in [gam_scenarios::Variant::Id, gam_scenarios::Variant::Ood] {
             let (trial, start, mut now, world) = scenario_frames(task, variant)?;
             now.instance = None;
-            let objects: Vec<gam_core::planner_wire::ObjectDescription> = trial
-                .objects
-                .iter()
-                .filter(|o| !o.distractor)
-                .map(|o| gam_core::planner_wire::ObjectDescription {
-                    id: o.id.clone(),
-                    kind: o.kind,
-                    color: o.color.clone(),
-                    size_m: o.size_m,
-                })
-                .collect();
+            let objects = trial.object_descriptions();
             let step = &trial.steps[0];
             let request = SelectRequest {
                 step: &step.id,

@@ -72,29 +72,7 @@ pub(crate) fn id_at(frame: &Frame, p: PixelPoint) -> u16 {
 /// The instance pixel nearest the instance's centroid (what the planners point at).
 pub(crate) fn visible_point(frame: &Frame, id: u16) -> Option<PixelPoint> {
     let inst = frame.instance.as_ref()?;
-    let w = inst.width_px as usize;
-    let (mut sx, mut sy, mut n) = (0.0, 0.0, 0usize);
-    for (i, &v) in inst.data.iter().enumerate() {
-        if v == id {
-            sx += (i % w) as f64;
-            sy += (i / w) as f64;
-            n += 1;
-        }
-    }
-    if n == 0 {
-        return None;
-    }
-    let (cx, cy) = (sx / n as f64, sy / n as f64);
-    let mut best: Option<(f64, usize)> = None;
-    for (i, &v) in inst.data.iter().enumerate() {
-        if v == id {
-            let d = ((i % w) as f64 - cx).hypot((i / w) as f64 - cy);
-            if best.is_none_or(|b| d < b.0) {
-                best = Some((d, i));
-            }
-        }
-    }
-    best.map(|(_, i)| PixelPoint::new((i % w) as f64, (i / w) as f64))
+    inst.visible_pixel(id).map(|(c, r)| PixelPoint::new(f64::from(c), f64::from(r)))
 }
 
 /// Yaw difference folded to quarter turns (boxes with square footprints), radians.
@@ -133,62 +111,9 @@ pub(crate) fn pick_place_chunks(
     targets.chunks(chunk).map(<[_]>::to_vec).collect()
 }
 
-/// The light colour of a black body at `kelvin`, green 1 (Tanner Helland's fit, as the
-/// scenarios' OOD variants draw it).
-pub(crate) fn kelvin_rgb(kelvin: f64) -> [f64; 3] {
-    let t = kelvin / 100.0;
-    let r = if t <= 66.0 { 255.0 } else { 329.698_727_446 * (t - 60.0).powf(-0.133_204_759_2) };
-    let g = if t <= 66.0 {
-        99.470_802_586_1 * t.ln() - 161.119_568_166_1
-    } else {
-        288.122_169_528_3 * (t - 60.0).powf(-0.075_514_849_2)
-    };
-    let b = if t >= 66.0 {
-        255.0
-    } else if t <= 19.0 {
-        0.0
-    } else {
-        138.517_731_223_1 * (t - 10.0).ln() - 305.044_792_730_7
-    };
-    let [r, g, b] = [r, g, b].map(|v: f64| v.clamp(0.0, 255.0));
-    let g = g.max(1.0);
-    [r / g, 1.0, b / g]
-}
-
-/// An out-of-distribution look drawn from `seed` in the scenarios' OOD ranges: light
-/// 0.4-1.1, ambient 0.3-0.6, 3000-7500 K, a random direction, a textured table that is
-/// sometimes near one of `near` colours.
+/// An out-of-distribution look drawn from `seed` in the scenarios' default OOD ranges
+/// (light, ambient, colour temperature, direction, a textured table that is sometimes
+/// near one of `near` colours).
 pub(crate) fn ood_appearance(seed: u64, near: &[[u8; 3]]) -> Appearance {
-    use gam_core::wire::Surface;
-    use rand::{Rng, SeedableRng};
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-    let surface = |rng: &mut rand_chacha::ChaCha8Rng| {
-        let base: [u8; 3] = [rng.gen_range(60..230), rng.gen_range(60..230), rng.gen_range(60..230)];
-        let a = if !near.is_empty() && rng.gen_bool(0.4) {
-            near[rng.gen_range(0..near.len())].map(|v| (i32::from(v) + rng.gen_range(-25..=25)).clamp(0, 255) as u8)
-        } else {
-            base
-        };
-        let b = a.map(|v| (i32::from(v) + rng.gen_range(-70..=70)).clamp(0, 255) as u8);
-        match rng.gen_range(0..3) {
-            0 => Surface::Checker { rgb_a: a, rgb_b: b, cell_m: rng.gen_range(0.03..0.12) },
-            1 => Surface::Stripes {
-                rgb_a: a,
-                rgb_b: b,
-                period_m: rng.gen_range(0.03..0.15),
-                angle_rad: rng.gen_range(0.0..std::f64::consts::PI),
-            },
-            _ => Surface::Noise { rgb_a: a, rgb_b: b, scale_m: rng.gen_range(0.03..0.2), seed: rng.gen() },
-        }
-    };
-    let table = surface(&mut rng);
-    let background = surface(&mut rng);
-    Appearance {
-        ambient: rng.gen_range(0.3..=0.6),
-        light_direction_base: [rng.gen_range(-0.8..0.8), rng.gen_range(-0.8..0.8), -1.0],
-        light_intensity: rng.gen_range(0.4..=1.1),
-        light_rgb: kelvin_rgb(rng.gen_range(3000.0..=7500.0)),
-        table,
-        background,
-    }
+    gam_scenarios::ood_appearance(seed, near)
 }
