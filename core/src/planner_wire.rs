@@ -1,10 +1,13 @@
 //! What a planner is asked and what it answers (the `Planner` trait's request and answer,
-//! and later the `<ns>/planner/<name>/select` protocol).
+//! and the planner protocol that carries them over zenoh, PROTOCOL.md "Planner").
 
 use serde::{Deserialize, Serialize};
 
+use crate::codec::{self, Blob, BlobRef, CodecError, DType};
 use crate::geometry::PixelPoint;
-use crate::wire::ObjectKind;
+use crate::image::{DepthImage, InstanceImage, Rgb8Image};
+use crate::keys::KeySpace;
+use crate::wire::{Frame, FrameHeader, ObjectKind, PROTOCOL_VERSION};
 
 /// How a target is asked for.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -64,4 +67,280 @@ pub struct SelectAnswer {
     pub selections: Vec<Selection>,
     /// The planner's raw output (text for a VLM).
     pub raw: String,
+}
+
+// ---------------------------------------------------------------------------------------
+// The planner protocol (PROTOCOL.md "Planner"): `<ns>/planner/<name>/begin` and
+// `<ns>/planner/<name>/select`.
+
+/// The key prefix of a planner served under a namespace: `<ns>/planner/<name>`; its
+/// queryables are `<prefix>/begin` and `<prefix>/select`.
+pub fn planner_prefix(keys: &KeySpace, name: &str) -> String {
+    format!("{}/planner/{name}", keys.namespace())
+}
+
+/// The last chunk of the begin key.
+pub const BEGIN: &str = "begin";
+/// The last chunk of the select key.
+pub const SELECT: &str = "select";
+
+/// `<prefix>/begin`: an episode starts (the trait's `begin_episode`).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct PlannerBeginRequest {
+    pub v: u32,
+    /// `<task>_<variant>_<trial:03>`.
+    pub episode: String,
+}
+
+/// The reply to a begin request: what the served planner is.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct PlannerInfo {
+    pub v: u32,
+    /// The served planner's own name (`oracle`).
+    pub name: String,
+    /// Whether its frames must carry instance ids (simulator-only planners): a client
+    /// then asks the world for them and sends them along.
+    pub needs_instance_ids: bool,
+}
+
+/// A context frame of a select request: what memory says about it; its images are the
+/// blobs `context[<i>].rgb`, `context[<i>].depth` (and `context[<i>].instance`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ContextFrameHeader {
+    /// What the frame is (`start`, `step:red_block:end`).
+    pub label: String,
+    pub stamp_s: f64,
+    pub frame: FrameHeader,
+}
+
+/// The header of `<prefix>/select` (bulk): the trait's `SelectRequest`; the current
+/// frame's images are the blobs `frame.rgb` (u8 [h, w, 3]), `frame.depth` (f32 [h, w])
+/// and, when the frame has them, `frame.instance` (u16 [h, w]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PlannerSelectRequest {
+    pub v: u32,
+    pub step: String,
+    pub instruction: String,
+    pub queries: Vec<TargetQuery>,
+    pub objects: Vec<ObjectDescription>,
+    pub frame: FrameHeader,
+    #[serde(default)]
+    pub context: Vec<ContextFrameHeader>,
+}
+
+/// The reply to a select request: the trait's `SelectAnswer` with `v`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PlannerSelectReply {
+    pub v: u32,
+    pub selections: Vec<Selection>,
+    pub raw: String,
+}
+
+impl From<SelectAnswer> for PlannerSelectReply {
+    fn from(a: SelectAnswer) -> Self {
+        Self { v: PROTOCOL_VERSION, selections: a.selections, raw: a.raw }
+    }
+}
+
+impl From<PlannerSelectReply> for SelectAnswer {
+    fn from(r: PlannerSelectReply) -> Self {
+        Self { selections: r.selections, raw: r.raw }
+    }
+}
+
+/// A decoded select request: the header and the frames rebuilt from its blobs.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DecodedSelect {
+    pub header: PlannerSelectRequest,
+    pub frame: Frame,
+    /// One per `header.context`, in order.
+    pub context: Vec<Frame>,
+}
+
+struct FrameBytes {
+    rgb_name: String,
+    depth_name: String,
+    instance_name: String,
+    shape3: [usize; 3],
+    shape2: [usize; 2],
+    depth: Vec<u8>,
+    instance: Option<Vec<u8>>,
+}
+
+impl FrameBytes {
+    fn new(prefix: &str, f: &Frame) -> Self {
+        let (h, w) = (f.rgb.height_px as usize, f.rgb.width_px as usize);
+        Self {
+            rgb_name: format!("{prefix}.rgb"),
+            depth_name: format!("{prefix}.depth"),
+            instance_name: format!("{prefix}.instance"),
+            shape3: [h, w, 3],
+            shape2: [h, w],
+            depth: codec::f32_to_le_bytes(&f.depth.data),
+            instance: f.instance.as_ref().map(|i| codec::u16_to_le_bytes(&i.data)),
+        }
+    }
+
+    fn push<'a>(&'a self, f: &'a Frame, out: &mut Vec<BlobRef<'a>>) {
+        out.push(BlobRef { name: &self.rgb_name, dtype: DType::U8, shape: &self.shape3, bytes: &f.rgb.data });
+        out.push(BlobRef { name: &self.depth_name, dtype: DType::F32, shape: &self.shape2, bytes: &self.depth });
+        if let Some(inst) = &self.instance {
+            out.push(BlobRef { name: &self.instance_name, dtype: DType::U16, shape: &self.shape2, bytes: inst });
+        }
+    }
+}
+
+/// Encodes a select request; the frame headers of `header` are written from `frame` and
+/// `context` (one per `header.context`, in order; extra entries of either are dropped).
+pub fn encode_select_request(header: &PlannerSelectRequest, frame: &Frame, context: &[&Frame]) -> Vec<u8> {
+    let mut header = header.clone();
+    header.frame = frame.header.clone();
+    header.context.truncate(context.len());
+    for (c, f) in header.context.iter_mut().zip(context) {
+        c.frame = f.header.clone();
+    }
+    let current = FrameBytes::new("frame", frame);
+    let ctx: Vec<FrameBytes> = context
+        .iter()
+        .take(header.context.len())
+        .enumerate()
+        .map(|(i, f)| FrameBytes::new(&format!("context[{i}]"), f))
+        .collect();
+    let mut blobs = Vec::new();
+    current.push(frame, &mut blobs);
+    for (b, f) in ctx.iter().zip(context) {
+        b.push(f, &mut blobs);
+    }
+    codec::encode_bulk(&header, &blobs)
+}
+
+fn frame_from_blobs(prefix: &str, header: &FrameHeader, blobs: &[Blob]) -> Result<Frame, CodecError> {
+    let (w, h) = (header.intrinsics.width_px, header.intrinsics.height_px);
+    let (hu, wu) = (h as usize, w as usize);
+    let find = |suffix: &str, dtype: DType, shape: &[usize]| -> Result<Option<&Blob>, CodecError> {
+        let name = format!("{prefix}.{suffix}");
+        match blobs.iter().find(|b| b.name == name) {
+            None => Ok(None),
+            Some(b) if b.dtype == dtype && b.shape == shape => Ok(Some(b)),
+            Some(b) => Err(CodecError::Blob {
+                name,
+                message: format!(
+                    "expected {dtype:?} {shape:?} (the frame's intrinsics), got {:?} {:?}",
+                    b.dtype, b.shape
+                ),
+            }),
+        }
+    };
+    let missing = |suffix: &str| CodecError::Blob { name: format!("{prefix}.{suffix}"), message: "missing".into() };
+    let bad = |suffix: &str| {
+        let name = format!("{prefix}.{suffix}");
+        move |e: crate::image::ImageError| CodecError::Blob { name, message: e.to_string() }
+    };
+    let rgb = find("rgb", DType::U8, &[hu, wu, 3])?.ok_or_else(|| missing("rgb"))?;
+    let depth = find("depth", DType::F32, &[hu, wu])?.ok_or_else(|| missing("depth"))?;
+    let inst = find("instance", DType::U16, &[hu, wu])?;
+    Ok(Frame {
+        header: header.clone(),
+        rgb: Rgb8Image::from_raw(w, h, rgb.bytes.clone()).map_err(bad("rgb"))?,
+        depth: DepthImage::from_raw(w, h, codec::f32_from_le_bytes(&depth.bytes)).map_err(bad("depth"))?,
+        instance: inst
+            .map(|b| InstanceImage::from_raw(w, h, codec::u16_from_le_bytes(&b.bytes)))
+            .transpose()
+            .map_err(bad("instance"))?,
+    })
+}
+
+/// Decodes a select request: the version, the header (a bad field is named by its path)
+/// and every frame's blobs (a missing or misshapen one is named, `blobs.frame.rgb`).
+pub fn decode_select_request(bytes: &[u8]) -> Result<DecodedSelect, CodecError> {
+    let (header, blobs): (PlannerSelectRequest, _) = codec::decode_bulk(bytes)?;
+    let frame = frame_from_blobs("frame", &header.frame, &blobs)?;
+    let context = header
+        .context
+        .iter()
+        .enumerate()
+        .map(|(i, c)| frame_from_blobs(&format!("context[{i}]"), &c.frame, &blobs))
+        .collect::<Result<Vec<_>, _>>()?;
+    Ok(DecodedSelect { header, frame, context })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::{Intrinsics, Pose};
+
+    fn frame(seq: u64, with_instance: bool) -> Frame {
+        let (w, h) = (4, 3);
+        let mut rgb = Rgb8Image::filled(w, h, 7);
+        rgb.put(1, 2, [1, 2, 3]);
+        let mut depth = DepthImage::filled(w, h, 1.5);
+        depth.data[5] = f32::NAN;
+        Frame {
+            header: FrameHeader {
+                v: PROTOCOL_VERSION,
+                camera: "front".into(),
+                seq,
+                stamp_s: seq as f64 * 0.1,
+                intrinsics: Intrinsics::from_hfov(w, h, 1.0),
+                T_base_camera: Pose::identity(),
+            },
+            rgb,
+            depth,
+            instance: with_instance.then(|| InstanceImage::filled(w, h, 11)),
+        }
+    }
+
+    fn header(f: &Frame, context: &[&Frame]) -> PlannerSelectRequest {
+        PlannerSelectRequest {
+            v: PROTOCOL_VERSION,
+            step: "s".into(),
+            instruction: "do it".into(),
+            queries: vec![TargetQuery {
+                role: "object".into(),
+                text: "the red block".into(),
+                form: QueryForm::Object,
+                referent: Some("red_block".into()),
+                candidates: vec![],
+                position_m: None,
+            }],
+            objects: vec![],
+            frame: f.header.clone(),
+            context: context
+                .iter()
+                .map(|c| ContextFrameHeader { label: "start".into(), stamp_s: 0.5, frame: c.header.clone() })
+                .collect(),
+        }
+    }
+
+    #[test]
+    fn select_request_round_trips_with_context_and_instance() {
+        let (f, c) = (frame(3, true), frame(1, false));
+        let bytes = encode_select_request(&header(&f, &[&c]), &f, &[&c]);
+        let back = decode_select_request(&bytes).unwrap();
+        assert_eq!(back.header, header(&f, &[&c]));
+        assert_eq!(back.frame.rgb, f.rgb);
+        assert!(back.frame.depth.data[5].is_nan() && back.frame.depth.data[4] == 1.5);
+        assert_eq!(back.frame.instance, f.instance);
+        assert_eq!(back.context.len(), 1);
+        assert_eq!(back.context[0].header.seq, 1);
+        assert!(back.context[0].instance.is_none());
+    }
+
+    #[test]
+    fn bad_select_requests_name_the_field() {
+        let f = frame(3, false);
+        let mut bytes = encode_select_request(&header(&f, &[&f]), &f, &[&f]);
+        // Drop the last blob (`context[0].depth`) from the payload.
+        bytes.truncate(bytes.len() - 4 * 12);
+        let err = decode_select_request(&bytes).unwrap_err();
+        assert_eq!(err.field().as_deref(), Some("blobs.context[0].depth"), "{err}");
+        let mut value = serde_json::to_value(header(&f, &[])).unwrap();
+        value["queries"][0]["form"] = "sideways".into();
+        let bytes = codec::encode_bulk(&value, &[]);
+        let err = decode_select_request(&bytes).unwrap_err();
+        assert_eq!(err.field().as_deref(), Some("queries[0].form"), "{err}");
+        let bytes = codec::encode_bulk(&header(&f, &[]), &[]);
+        let err = decode_select_request(&bytes).unwrap_err();
+        assert_eq!(err.field().as_deref(), Some("blobs.frame.rgb"), "{err}");
+    }
 }

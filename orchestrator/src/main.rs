@@ -45,6 +45,8 @@ enum Serve {
     World(commands::serve::WorldArgs),
     /// The GAM skill (goal / feedback / result / cancel) and its tracker service.
     Skill(commands::serve::SkillArgs),
+    /// A planner (any built-in one) on `<ns>/planner/<name>/{begin,select}`.
+    Planner(commands::serve::PlannerArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -89,6 +91,7 @@ fn main() -> Result<()> {
     match cli.command {
         Command::Serve { what: Serve::World(args) } => commands::serve::world(args),
         Command::Serve { what: Serve::Skill(args) } => commands::serve::skill(args),
+        Command::Serve { what: Serve::Planner(args) } => commands::serve::planner(args),
         Command::Bench { what: Bench::Render(args) } => commands::bench::render(args),
         Command::Bench { what: Bench::SkillRtt(args) } => commands::bench::skill_rtt(args),
         Command::Bench { what: Bench::Observation(args) } => commands::bench::observation(args),

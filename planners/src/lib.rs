@@ -10,10 +10,17 @@
 //!   (`DIR/episodes/<id>/episode.json`), so an episode can be re-run exactly.
 //! - `amnesic`: the oracle without memory: it answers memory queries from what it sees
 //!   now, as a planner that ignores the episode history would. Memory tasks expose it.
+//! - `zenoh=KEY`: a planner served over zenoh, in any language ([`remote`], PROTOCOL.md
+//!   "Planner"); [`remote::PlannerServer`] serves any of these on the bus.
 //! - `vision`: answers from pixels only ([`vision`]): the current frame's RGB and depth,
 //!   the context frames from memory and the object descriptions; it never reads instance
 //!   ids and gets no handle to the world's truth.
+//!
+//! [`molmo2`] reads Molmo2's pointing answers (`<points coords=..>`, `<tracks ..>`, the
+//! Molmo 1 forms) into points on the current frame.
 
+pub mod molmo2;
+pub mod remote;
 pub mod vision;
 
 use std::collections::BTreeMap;
@@ -105,6 +112,7 @@ impl Default for Registry {
         r.register("oracle", |env, _| Ok(Box::new(OraclePlanner::new(env.world.clone(), true))));
         r.register("amnesic", |env, _| Ok(Box::new(OraclePlanner::new(env.world.clone(), false))));
         r.register("vision", |_, _| Ok(Box::new(vision::VisionPlanner::new())));
+        r.register("zenoh", |env, arg| Ok(Box::new(remote::ZenohPlanner::from_arg(env, arg)?)));
         r.register("replay", |_, arg| {
             let dir = arg.ok_or_else(|| PlannerError::Failed {
                 planner: "replay".into(),
@@ -391,10 +399,10 @@ mod tests {
     #[test]
     fn unknown_planners_list_the_known_ones() {
         let r = Registry::default();
-        assert_eq!(r.names(), vec!["amnesic", "oracle", "replay", "vision"]);
+        assert_eq!(r.names(), vec!["amnesic", "oracle", "replay", "vision", "zenoh"]);
         assert!(!r.makers.contains_key("nope"));
         let err = PlannerError::Unknown { name: "nope".into(), known: r.names().join(", ") };
-        assert_eq!(err.to_string(), "unknown planner `nope` (known: amnesic, oracle, replay, vision)");
+        assert_eq!(err.to_string(), "unknown planner `nope` (known: amnesic, oracle, replay, vision, zenoh)");
     }
 
     #[test]

@@ -25,7 +25,8 @@ use super::serve::SkillComponents;
 #[derive(Debug, Clone, clap::Args)]
 pub struct RunOptions {
     /// Planner: `vision` (pixels), `oracle` (simulator truth), `amnesic`, `replay=DIR`,
-    /// or a registered name (`NAME=ARG`).
+    /// `zenoh=NAME|KEY` (a planner served over zenoh, e.g. by `gam serve planner`), or a
+    /// registered name (`NAME=ARG`).
     #[arg(long, default_value = "vision")]
     pub planner: String,
     /// Evaluator: `sim` (world truth) or `operator` (a person labels each step).

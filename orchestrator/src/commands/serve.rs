@@ -158,3 +158,57 @@ pub fn skill(args: SkillArgs) -> Result<()> {
         Ok(())
     })
 }
+
+#[derive(Debug, clap::Args)]
+pub struct PlannerArgs {
+    #[command(flatten)]
+    pub bus: BusArgs,
+    /// The planner to serve: `oracle`, `amnesic`, `vision`, `replay=DIR`, or a registered
+    /// name (`NAME=ARG`), as `gam eval --planner` takes it.
+    #[arg(long)]
+    pub planner: String,
+    /// The name it is served under (`<ns>/planner/<name>/...`); the planner's name (the
+    /// part of --planner before `=`) by default.
+    #[arg(long, value_name = "KEYNAME")]
+    pub name: Option<String>,
+}
+
+/// `gam serve planner`: any built-in planner on `<ns>/planner/<name>/{begin,select}`.
+pub fn planner(args: PlannerArgs) -> Result<()> {
+    use gam_core::world_client::WorldClient;
+    use gam_planners::remote::PlannerServer;
+    use gam_planners::{PlannerEnv, Registry};
+
+    let keys = args.bus.keys()?;
+    let name = args.name.clone().unwrap_or_else(|| args.planner.split('=').next().unwrap_or_default().to_owned());
+    let mut bus_config = args.bus.config("tcp/127.0.0.1:7449");
+    if bus_config.connect.is_empty() && bus_config.config_file.is_none() {
+        bus_config.connect = vec![format!("tcp/127.0.0.1:{}", bus::DEFAULT_PORT)];
+    }
+    super::runtime()?.block_on(async move {
+        let session = bus::open(&bus_config).await.context("opening the zenoh session")?;
+        let world = WorldClient::new(session.clone(), keys, "front");
+        let env = PlannerEnv { world: world.clone() };
+        let planner = Registry::default().build(&args.planner, &env)?;
+        if planner.needs_instance_ids() {
+            // A simulator-only planner asks the world's truth: the world must be there.
+            world
+                .wait_alive(std::time::Duration::from_secs(30))
+                .await
+                .context("waiting for the world (a simulator-only planner asks its truth)")?;
+        }
+        let server = PlannerServer::new(&env, &name, planner)?;
+        tracing::info!(
+            prefix = server.prefix(),
+            listen = ?bus_config.listen,
+            connect = ?bus_config.connect,
+            "gam planner ready; Ctrl-C stops it"
+        );
+        tokio::select! {
+            served = server.serve() => served?,
+            stop = tokio::signal::ctrl_c() => stop.context("waiting for Ctrl-C")?,
+        }
+        session.close().await.map_err(|e| anyhow::anyhow!("closing the session: {e}"))?;
+        Ok(())
+    })
+}
