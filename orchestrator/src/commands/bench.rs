@@ -243,29 +243,43 @@ fn scenario_frames(
     Ok((trial, start, now, world))
 }
 
+/// The paper tasks the perception benchmarks run on (first ID and OOD trial each).
+const BENCH_TASKS: [&str; 4] = ["sort_into_bowls", "clear_the_table", "uncover_rgb", "restore_layout"];
+
+/// The selection request of a trial's first step on `now`, with `start` as the context
+/// frame the memory queries read.
+fn first_step_request<'a>(
+    trial: &'a gam_scenarios::Trial,
+    start: &'a gam_core::wire::Frame,
+    now: &'a gam_core::wire::Frame,
+    objects: &'a [gam_core::planner_wire::ObjectDescription],
+) -> gam_planners::SelectRequest<'a> {
+    let step = &trial.steps[0];
+    gam_planners::SelectRequest {
+        step: &step.id,
+        instruction: &trial.instruction,
+        queries: &step.targets,
+        frame: now,
+        context: vec![gam_planners::ContextFrame { label: "start", stamp_s: 0.0, frame: start }],
+        objects,
+    }
+}
+
 /// Times the vision planner: segmentation of one frame, and a whole selection (both
 /// target queries of a step; memory queries segment the start frame once per episode)
 /// on the first ID and OOD trial of each paper task.
 #[allow(clippy::print_stdout)]
 pub fn planner(args: PlannerArgs) -> Result<()> {
     use gam_planners::vision::VisionPlanner;
-    use gam_planners::{ContextFrame, SelectRequest};
     anyhow::ensure!(args.iterations > 0, "--iterations must be at least 1");
     let mut all = Vec::new();
-    for task in ["sort_into_bowls", "clear_the_table", "uncover_rgb", "restore_layout"] {
+    for task in BENCH_TASKS {
         for variant in [gam_scenarios::Variant::Id, gam_scenarios::Variant::Ood] {
             let (trial, start, mut now, _) = scenario_frames(task, variant)?;
             now.instance = None;
             let objects = trial.object_descriptions();
             let step = &trial.steps[0];
-            let request = SelectRequest {
-                step: &step.id,
-                instruction: &trial.instruction,
-                queries: &step.targets,
-                frame: &now,
-                context: vec![ContextFrame { label: "start", stamp_s: 0.0, frame: &start }],
-                objects: &objects,
-            };
+            let request = first_step_request(&trial, &start, &now, &objects);
             let mut planner = VisionPlanner::new();
             let mut seg_ms = Vec::new();
             let mut sel_ms = Vec::new();
@@ -315,26 +329,17 @@ pub struct GrounderArgs {
 #[allow(clippy::print_stdout)]
 pub fn grounder(args: GrounderArgs) -> Result<()> {
     use gam_planners::vision::VisionPlanner;
-    use gam_planners::{ContextFrame, SelectRequest};
     use gam_skills::grounder::{Prompt, VisionGrounder};
     use gam_skills::perception::{RobotView, DEFAULT_ROBOT_MARGIN_M};
     anyhow::ensure!(args.iterations > 0, "--iterations must be at least 1");
     let mut robot = gam_core::robot::RobotModel::panda()?;
     let mut all = Vec::new();
-    for task in ["sort_into_bowls", "clear_the_table", "uncover_rgb", "restore_layout"] {
+    for task in BENCH_TASKS {
         for variant in [gam_scenarios::Variant::Id, gam_scenarios::Variant::Ood] {
             let (trial, start, mut now, world) = scenario_frames(task, variant)?;
             now.instance = None;
             let objects = trial.object_descriptions();
-            let step = &trial.steps[0];
-            let request = SelectRequest {
-                step: &step.id,
-                instruction: &trial.instruction,
-                queries: &step.targets,
-                frame: &now,
-                context: vec![ContextFrame { label: "start", stamp_s: 0.0, frame: &start }],
-                objects: &objects,
-            };
+            let request = first_step_request(&trial, &start, &now, &objects);
             let answer = VisionPlanner::new().select_now(&request)?;
             let prompts: Vec<Prompt> = answer
                 .selections
