@@ -134,11 +134,16 @@ pub struct PlannerSelectReply {
     pub v: u32,
     pub selections: Vec<Selection>,
     pub raw: String,
+    /// What the served planner exchanged with a model for this request (the trait's
+    /// `take_transcript`, e.g. Molmo2 chat completions without image bytes); absent when
+    /// none.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub transcript: Vec<serde_json::Value>,
 }
 
 impl From<SelectAnswer> for PlannerSelectReply {
     fn from(a: SelectAnswer) -> Self {
-        Self { v: PROTOCOL_VERSION, selections: a.selections, raw: a.raw }
+        Self { v: PROTOCOL_VERSION, selections: a.selections, raw: a.raw, transcript: Vec::new() }
     }
 }
 

@@ -186,6 +186,19 @@ pub enum Entry {
         /// How long the planner took, milliseconds.
         latency_ms: f64,
     },
+    /// One request of a planner to a model and its answer (a Molmo2 chat completion):
+    /// the prompt, the images described (never their bytes), every attempt with its
+    /// latency, the raw answer and what was read from it. Kept as JSON so the planner
+    /// crate can evolve.
+    PlannerExchange {
+        /// The step.
+        step: String,
+        /// The exchange, as the planner crate serializes it.
+        exchange: serde_json::Value,
+        /// From the request to the answer (or the last failure), retries included, ms;
+        /// `None` when the planner did not say.
+        latency_ms: Option<f64>,
+    },
     /// A tracker was reinitialized with labelled points.
     TrackerReinit {
         /// The step.
@@ -250,6 +263,7 @@ impl Entry {
             Entry::Keyframe { .. } => "keyframe",
             Entry::PlannerRequest { .. } => "planner_request",
             Entry::PlannerAnswer { .. } => "planner_answer",
+            Entry::PlannerExchange { .. } => "planner_exchange",
             Entry::TrackerReinit { .. } => "tracker_reinit",
             Entry::SkillGoal { .. } => "skill_goal",
             Entry::SkillFeedback { .. } => "skill_feedback",
@@ -266,6 +280,7 @@ impl Entry {
             Entry::Keyframe { step, .. } => step.as_deref(),
             Entry::PlannerRequest { step, .. }
             | Entry::PlannerAnswer { step, .. }
+            | Entry::PlannerExchange { step, .. }
             | Entry::TrackerReinit { step, .. }
             | Entry::SkillGoal { step, .. }
             | Entry::SkillFeedback { step, .. }

@@ -480,6 +480,11 @@ mod tests {
                 answer: serde_json::json!({"raw": "<points coords=\"1 1 900 400\">red</points>", "x": 1.0 / 3.0}),
                 latency_ms: 12.345_678_901_234,
             });
+            m.record(Entry::PlannerExchange {
+                step: step.clone(),
+                exchange: serde_json::json!({"answer": "There are none.", "attempts": [{"status": 500}, {"status": 200}]}),
+                latency_ms: if s == 1 { None } else { Some(401.0 / 3.0) },
+            });
             m.record(Entry::TrackerReinit {
                 step: step.clone(),
                 tracker: "lk".into(),

@@ -297,7 +297,12 @@ async fn run_step(
         });
         memory.record(Entry::PlannerRequest { step: id.into(), request: request_json });
         let t = Instant::now();
-        let answer: SelectAnswer = match c.planner.select(&request).await {
+        let selected = c.planner.select(&request).await;
+        for exchange in c.planner.take_transcript() {
+            let latency_ms = exchange.get("latency_ms").and_then(serde_json::Value::as_f64);
+            memory.record(Entry::PlannerExchange { step: id.into(), exchange, latency_ms });
+        }
+        let answer: SelectAnswer = match selected {
             Ok(a) => a,
             Err(e) => {
                 memory.note(format!("planner failed on {id}: {e}"));

@@ -32,6 +32,11 @@ enum Command {
     Run(commands::eval::RunArgs),
     /// Rebuild reports from episodes.jsonl; several directories side by side.
     Report(commands::eval::ReportArgs),
+    /// Planners: ask a pointing model about image files.
+    Planner {
+        #[command(subcommand)]
+        what: PlannerCmd,
+    },
     /// Scenario files: JSON schema, validation.
     Scenario {
         #[command(subcommand)]
@@ -47,6 +52,13 @@ enum Serve {
     Skill(commands::serve::SkillArgs),
     /// A planner (any built-in one) on `<ns>/planner/<name>/{begin,select}`.
     Planner(commands::serve::PlannerArgs),
+}
+
+#[derive(Debug, Subcommand)]
+enum PlannerCmd {
+    /// Ask `molmo2=URL` one query about an image: print the raw answer and the parsed
+    /// points, and write the image with the points drawn on it.
+    Probe(commands::planner::ProbeArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -101,6 +113,7 @@ fn main() -> Result<()> {
         Command::Eval(args) => commands::eval::eval(args),
         Command::Run(args) => commands::eval::run(args),
         Command::Report(args) => commands::eval::report_cmd(args),
+        Command::Planner { what: PlannerCmd::Probe(args) } => commands::planner::probe(args),
         Command::Scenario { what } => commands::eval::scenario(what),
     }
 }

@@ -10,6 +10,8 @@
 //!   (`DIR/episodes/<id>/episode.json`), so an episode can be re-run exactly.
 //! - `amnesic`: the oracle without memory: it answers memory queries from what it sees
 //!   now, as a planner that ignores the episode history would. Memory tasks expose it.
+//! - `molmo2=URL` or `molmo2=FILE.toml`: Molmo2 served behind an OpenAI-compatible
+//!   chat-completions API (vLLM), [`molmo2::Molmo2Planner`].
 //! - `zenoh=KEY`: a planner served over zenoh, in any language ([`remote`], PROTOCOL.md
 //!   "Planner"); [`remote::PlannerServer`] serves any of these on the bus.
 //! - `vision`: answers from pixels only ([`vision`]): the current frame's RGB and depth,
@@ -76,6 +78,12 @@ pub trait Planner: Send {
         Ok(())
     }
     async fn select(&mut self, request: &SelectRequest<'_>) -> Result<SelectAnswer, PlannerError>;
+    /// What the planner exchanged with a model since the last call (requests without
+    /// image bytes, answers, latencies), for the episode record; the executor takes it
+    /// after every `select`, whether it succeeded or not.
+    fn take_transcript(&mut self) -> Vec<serde_json::Value> {
+        Vec::new()
+    }
 }
 
 /// Which episode is starting.
@@ -112,6 +120,7 @@ impl Default for Registry {
         r.register("oracle", |env, _| Ok(Box::new(OraclePlanner::new(env.world.clone(), true))));
         r.register("amnesic", |env, _| Ok(Box::new(OraclePlanner::new(env.world.clone(), false))));
         r.register("vision", |_, _| Ok(Box::new(vision::VisionPlanner::new())));
+        r.register("molmo2", |_, arg| Ok(Box::new(molmo2::Molmo2Planner::from_arg(arg)?)));
         r.register("zenoh", |env, arg| Ok(Box::new(remote::ZenohPlanner::from_arg(env, arg)?)));
         r.register("replay", |_, arg| {
             let dir = arg.ok_or_else(|| PlannerError::Failed {

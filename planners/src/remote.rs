@@ -48,6 +48,8 @@ pub struct ZenohPlanner {
     prefix: String,
     timeout: Duration,
     info: Option<PlannerInfo>,
+    /// The served planner's transcript of the last selections.
+    transcript: Vec<serde_json::Value>,
 }
 
 impl ZenohPlanner {
@@ -65,7 +67,14 @@ impl ZenohPlanner {
                 "`{prefix}` is not a planner key: give a planner name (`zenoh=oracle`) or a key prefix without wildcards"
             )));
         }
-        Ok(Self { world: env.world.clone(), key: key.to_owned(), prefix, timeout: DEFAULT_TIMEOUT, info: None })
+        Ok(Self {
+            world: env.world.clone(),
+            key: key.to_owned(),
+            prefix,
+            timeout: DEFAULT_TIMEOUT,
+            info: None,
+            transcript: Vec::new(),
+        })
     }
 
     /// Parses the text after `zenoh=`: `KEY[?timeout_s=N]`.
@@ -136,6 +145,11 @@ impl Planner for ZenohPlanner {
         Ok(())
     }
 
+    /// The served planner's transcript, as its replies carried it.
+    fn take_transcript(&mut self) -> Vec<serde_json::Value> {
+        std::mem::take(&mut self.transcript)
+    }
+
     async fn select(&mut self, request: &SelectRequest<'_>) -> Result<SelectAnswer, PlannerError> {
         let key = format!("{}/{SELECT}", self.prefix);
         let header = PlannerSelectRequest {
@@ -159,8 +173,9 @@ impl Planner for ZenohPlanner {
         let bytes = planner_wire::encode_select_request(&header, request.frame, &context);
         let reply =
             bus::query(self.world.session(), &key, bytes, self.timeout).await.map_err(|e| self.err(e.to_string()))?;
-        let reply: PlannerSelectReply = codec::decode_json(&reply)
+        let mut reply: PlannerSelectReply = codec::decode_json(&reply)
             .map_err(|e| self.err(format!("`{key}` answered with an undecodable message: {e}")))?;
+        self.transcript.append(&mut reply.transcript);
         for q in request.queries {
             if !reply.selections.iter().any(|s| s.role == q.role) {
                 return Err(self.err(format!("`{key}` answered no selection for role `{}`", q.role)));
@@ -287,11 +302,15 @@ pub async fn answer(planner: &mut dyn Planner, op: &str, payload: &[u8]) -> Resu
                     .collect(),
                 objects: &h.objects,
             };
-            let answer = planner
-                .select(&request)
-                .await
-                .map_err(|e| ErrorReply::new(ErrorCode::Internal, e.to_string(), None))?;
-            Ok(codec::encode_json(&PlannerSelectReply::from(answer)))
+            let selected = planner.select(&request).await;
+            let transcript = planner.take_transcript();
+            let answer = selected.map_err(|e| {
+                if !transcript.is_empty() {
+                    tracing::warn!(exchanges = ?transcript, "planner failed; its transcript does not reach the client");
+                }
+                ErrorReply::new(ErrorCode::Internal, e.to_string(), None)
+            })?;
+            Ok(codec::encode_json(&PlannerSelectReply { transcript, ..PlannerSelectReply::from(answer) }))
         }
         other => Err(ErrorReply::new(
             ErrorCode::BadRequest,

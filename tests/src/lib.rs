@@ -1,5 +1,8 @@
 //! Helpers for the end-to-end tests: build and start `gam` processes, pick free
-//! loopback ports, and stop children when a test ends (also when it fails).
+//! loopback ports, and stop children when a test ends (also when it fails); and a
+//! loopback chat-completions server for the Molmo2 planner ([`chat_server`]).
+
+pub mod chat_server;
 
 use std::net::TcpListener;
 use std::path::PathBuf;

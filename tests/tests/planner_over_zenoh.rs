@@ -26,6 +26,8 @@ use gam_tests::{free_port, gam_bin, spawn_gam, spawn_skill, spawn_world};
 /// Tells what it was given, in `raw`.
 struct Echo {
     episode: Option<String>,
+    /// What it "exchanged" at the last select, handed over by `take_transcript`.
+    transcript: Vec<serde_json::Value>,
 }
 
 type Answer<'a, T> = Pin<Box<dyn Future<Output = Result<T, PlannerError>> + Send + 'a>>;
@@ -79,7 +81,11 @@ impl Planner for Echo {
             .iter()
             .map(|q| Selection { role: q.role.clone(), points: vec![PixelPoint::new(2.0, 1.0)], none: false })
             .collect();
+        self.transcript = vec![serde_json::json!({"asked": r.step, "latency_ms": 1.5})];
         Box::pin(async move { Ok(SelectAnswer { selections, raw }) })
+    }
+    fn take_transcript(&mut self) -> Vec<serde_json::Value> {
+        std::mem::take(&mut self.transcript)
     }
 }
 
@@ -114,7 +120,8 @@ async fn a_served_planner_answers_over_two_sessions_and_refuses_bad_requests() {
     let client_session = bus::open(&BusConfig::connect_to(port)).await.unwrap();
     let server_env = PlannerEnv { world: WorldClient::new(server_session.clone(), keys.clone(), "front") };
     let client_env = PlannerEnv { world: WorldClient::new(client_session.clone(), keys.clone(), "front") };
-    let server = PlannerServer::new(&server_env, "echo", Box::new(Echo { episode: None })).unwrap();
+    let server =
+        PlannerServer::new(&server_env, "echo", Box::new(Echo { episode: None, transcript: Vec::new() })).unwrap();
     let alive = server.alive_key();
     assert_eq!(alive, "test/planner-unit/alive/planner/echo");
     tokio::spawn(server.serve());
@@ -152,6 +159,9 @@ async fn a_served_planner_answers_over_two_sessions_and_refuses_bad_requests() {
         answer.selections,
         vec![Selection { role: "object".into(), points: vec![PixelPoint::new(2.0, 1.0)], none: false }]
     );
+    // The served planner's transcript travels with the reply.
+    assert_eq!(planner.take_transcript(), vec![serde_json::json!({"asked": "red_block", "latency_ms": 1.5})]);
+    assert!(planner.take_transcript().is_empty());
 
     // A malformed request: an error reply naming the field; the server keeps serving.
     let key = "test/planner-unit/planner/echo/select";

@@ -1,0 +1,442 @@
+//! The Molmo2 planner (`--planner molmo2=URL` or `molmo2=FILE.toml`): it asks a Molmo2
+//! served behind an OpenAI-compatible chat-completions API (vLLM) to point at each target
+//! of a step, one request per target query.
+//!
+//! A request holds the step's context frames (oldest first) and then the current frame as
+//! `image_url` data URLs, each preceded by a line that says which image it is and when it
+//! was taken, then the query form's prompt template; temperature 0 by default. The answer
+//! is read by [`parse_answer`]: points on the current image are the targets (the first
+//! object's, when it points at several), points on a context image are recorded and not
+//! used, "There are none." is a `none` selection, and an answer with no usable point is a
+//! planner failure with the raw text kept. Every request (images as a description, never
+//! their bytes) and answer, with the latency of every attempt, is an [`Exchange`] that the
+//! executor writes to the episode record ([`crate::Planner::take_transcript`]).
+
+use std::io::Cursor;
+use std::time::Instant;
+
+use async_trait::async_trait;
+use base64::Engine;
+use gam_core::planner_wire::{QueryForm, SelectAnswer, Selection, TargetQuery};
+use gam_core::{PixelPoint, Rgb8Image};
+use serde::{Deserialize, Serialize};
+
+use super::config::{render, ImageEncoding, Molmo2Config, TemplateVars};
+use super::http::{ApiKey, Attempt, CallOutcome, ChatClient, Completion};
+use super::parse::{parse_answer, ImageInfo, ParsedAnswer};
+use crate::{Planner, PlannerError, SelectRequest};
+
+/// One image of a prompt.
+#[derive(Debug, Clone, Copy)]
+pub struct PromptImage<'a> {
+    pub rgb: &'a Rgb8Image,
+    /// What it is (`start`, `step:red_block:end`, `current`).
+    pub label: &'a str,
+    pub stamp_s: Option<f64>,
+    pub current: bool,
+}
+
+/// An image as it was sent, for the record.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SentImage {
+    /// 1-based index in the prompt.
+    pub index: usize,
+    pub label: String,
+    pub stamp_s: Option<f64>,
+    pub current: bool,
+    pub width_px: u32,
+    pub height_px: u32,
+    /// After scaling to `image.max_side_px`.
+    pub sent_width_px: u32,
+    pub sent_height_px: u32,
+    pub mime: String,
+    pub bytes: usize,
+    /// The text line that introduced it in the prompt.
+    pub caption: String,
+}
+
+/// How an exchange ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ExchangeOutcome {
+    /// Points on the current image were selected.
+    Points,
+    /// The model said there is no such target.
+    None,
+    /// The model answered, with no point on the current image and no "There are none.".
+    NoUsablePoint,
+    /// No answer (the last attempt's error is in `error`).
+    Failed,
+}
+
+/// One request and its answer, without image bytes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Exchange {
+    pub planner: String,
+    pub role: String,
+    pub form: QueryForm,
+    pub query: String,
+    pub endpoint: String,
+    pub model: String,
+    /// The prompt's text parts in order (captions, then the template's prompt).
+    pub prompt: String,
+    pub images: Vec<SentImage>,
+    /// The request body with every data URL replaced by `<image N>`.
+    pub request: serde_json::Value,
+    pub bearer_token: bool,
+    pub attempts: Vec<Attempt>,
+    /// From the first byte sent to the answer (or the last failure), retries included.
+    pub latency_ms: f64,
+    pub answer: Option<String>,
+    pub finish_reason: Option<String>,
+    pub usage: Option<serde_json::Value>,
+    pub parsed: Option<ParsedAnswer>,
+    /// The points used as targets, in pixels of the current frame.
+    pub used: Vec<PixelPoint>,
+    /// Points on the current image that were not used (further objects), in pixels.
+    pub unused: Vec<PixelPoint>,
+    pub outcome: ExchangeOutcome,
+    pub error: Option<String>,
+}
+
+/// What went wrong building the planner.
+#[derive(Debug, thiserror::Error)]
+pub enum Molmo2Error {
+    #[error(transparent)]
+    Config(#[from] super::config::ConfigError),
+    #[error("{0}")]
+    Setup(String),
+}
+
+/// An image encoded for a data URL.
+struct Encoded {
+    data_url: String,
+    width_px: u32,
+    height_px: u32,
+    bytes: usize,
+}
+
+/// Encodes an RGB image as the configured PNG or JPEG, scaled so that its longer side is at
+/// most `max_side_px`.
+fn encode(rgb: &Rgb8Image, config: &Molmo2Config) -> Result<Encoded, String> {
+    let img = image::RgbImage::from_raw(rgb.width_px, rgb.height_px, rgb.data.clone())
+        .ok_or_else(|| format!("a {}x{} image with {} bytes", rgb.width_px, rgb.height_px, rgb.data.len()))?;
+    let max_side = config.image.max_side_px;
+    let longer = rgb.width_px.max(rgb.height_px);
+    let img = if longer > max_side {
+        let scale = f64::from(max_side) / f64::from(longer);
+        let w = ((f64::from(rgb.width_px) * scale).round() as u32).max(1);
+        let h = ((f64::from(rgb.height_px) * scale).round() as u32).max(1);
+        image::imageops::resize(&img, w, h, image::imageops::FilterType::Triangle)
+    } else {
+        img
+    };
+    let mut buf = Cursor::new(Vec::new());
+    let encoding = config.image.encoding;
+    let result = match encoding {
+        ImageEncoding::Png => img.write_to(&mut buf, image::ImageFormat::Png),
+        ImageEncoding::Jpeg => img.write_with_encoder(image::codecs::jpeg::JpegEncoder::new_with_quality(
+            &mut buf,
+            config.image.jpeg_quality,
+        )),
+    };
+    result.map_err(|e| format!("cannot encode the image: {e}"))?;
+    let bytes = buf.into_inner();
+    let data_url =
+        format!("data:{};base64,{}", encoding.mime(), base64::engine::general_purpose::STANDARD.encode(&bytes));
+    Ok(Encoded { data_url, width_px: img.width(), height_px: img.height(), bytes: bytes.len() })
+}
+
+/// The caption line before image `index`.
+fn caption(index: usize, image: &PromptImage<'_>, current_stamp_s: Option<f64>) -> String {
+    let when = match (image.stamp_s, current_stamp_s) {
+        (Some(t), Some(now)) if !image.current => {
+            format!(", taken at t = {t:.1} s ({:.1} s before the current image)", (now - t).max(0.0))
+        }
+        (Some(t), _) => format!(", taken at t = {t:.1} s"),
+        (None, _) => String::new(),
+    };
+    if image.current {
+        format!("Image {index} is the current image{when}.")
+    } else {
+        format!("Image {index} is an earlier image (`{}`){when}.", image.label)
+    }
+}
+
+/// The Molmo2 planner (see the module docs).
+#[derive(Debug)]
+pub struct Molmo2Planner {
+    config: Molmo2Config,
+    client: ChatClient,
+    transcript: Vec<Exchange>,
+}
+
+impl Molmo2Planner {
+    /// A planner for `config`, which is checked; the API key is read now.
+    pub fn new(config: Molmo2Config) -> Result<Self, Molmo2Error> {
+        config.check("the planner configuration")?;
+        let key = ApiKey::from_config(&config.auth).map_err(Molmo2Error::Setup)?;
+        let client = ChatClient::new(&config.endpoint(), &config.http, key).map_err(Molmo2Error::Setup)?;
+        Ok(Self { config, client, transcript: Vec::new() })
+    }
+
+    /// Parses the text after `molmo2=`: a server URL (every default) or a TOML file.
+    pub fn from_arg(arg: Option<&str>) -> Result<Self, PlannerError> {
+        let fail = |message: String| PlannerError::Failed { planner: "molmo2".into(), message };
+        let arg = arg.map(str::trim).filter(|a| !a.is_empty()).ok_or_else(|| {
+            fail("give the server or a configuration: --planner molmo2=http://host:8000 or molmo2=FILE.toml".into())
+        })?;
+        let config = if arg.starts_with("http://") || arg.starts_with("https://") {
+            Molmo2Config::for_url(arg)
+        } else {
+            Molmo2Config::load(std::path::Path::new(arg)).map_err(|e| fail(e.to_string()))?
+        };
+        Self::new(config).map_err(|e| fail(e.to_string()))
+    }
+
+    pub fn config(&self) -> &Molmo2Config {
+        &self.config
+    }
+
+    /// Asks for one target on `images` (the current one among them) and reads the answer.
+    pub async fn ask(&self, images: &[PromptImage<'_>], query: &TargetQuery, instruction: &str) -> Exchange {
+        let current = images.iter().position(|i| i.current).map_or(images.len(), |i| i + 1);
+        let current_stamp_s = images.iter().find(|i| i.current).and_then(|i| i.stamp_s);
+        let template = self.config.prompts.get(query.form);
+        let prompt = render(template, &TemplateVars { query: &query.text, current, images: images.len(), instruction });
+        let mut exchange = Exchange {
+            planner: self.name(),
+            role: query.role.clone(),
+            form: query.form,
+            query: query.text.clone(),
+            endpoint: self.client.endpoint().to_owned(),
+            model: self.config.model.clone(),
+            prompt: String::new(),
+            images: Vec::new(),
+            request: serde_json::Value::Null,
+            bearer_token: self.client.has_key(),
+            attempts: Vec::new(),
+            latency_ms: 0.0,
+            answer: None,
+            finish_reason: None,
+            usage: None,
+            parsed: None,
+            used: Vec::new(),
+            unused: Vec::new(),
+            outcome: ExchangeOutcome::Failed,
+            error: None,
+        };
+        let mut parts = Vec::new();
+        let mut redacted = Vec::new();
+        let mut texts = Vec::new();
+        for (i, image) in images.iter().enumerate() {
+            let index = i + 1;
+            let encoded = match encode(image.rgb, &self.config) {
+                Ok(e) => e,
+                Err(e) => {
+                    exchange.error = Some(format!("image {index}: {e}"));
+                    return exchange;
+                }
+            };
+            let text = caption(index, image, current_stamp_s);
+            parts.push(serde_json::json!({"type": "text", "text": text}));
+            redacted.push(serde_json::json!({"type": "text", "text": text}));
+            parts.push(serde_json::json!({"type": "image_url", "image_url": {"url": encoded.data_url}}));
+            redacted.push(serde_json::json!({"type": "image_url", "image_url": {"url": format!("<image {index}>")}}));
+            exchange.images.push(SentImage {
+                index,
+                label: image.label.to_owned(),
+                stamp_s: image.stamp_s,
+                current: image.current,
+                width_px: image.rgb.width_px,
+                height_px: image.rgb.height_px,
+                sent_width_px: encoded.width_px,
+                sent_height_px: encoded.height_px,
+                mime: self.config.image.encoding.mime().to_owned(),
+                bytes: encoded.bytes,
+                caption: text.clone(),
+            });
+            texts.push(text);
+        }
+        parts.push(serde_json::json!({"type": "text", "text": prompt}));
+        redacted.push(serde_json::json!({"type": "text", "text": prompt}));
+        texts.push(prompt);
+        exchange.prompt = texts.join("\n");
+        let body = |content: Vec<serde_json::Value>| {
+            serde_json::json!({
+                "model": self.config.model,
+                "messages": [{"role": "user", "content": content}],
+                "temperature": self.config.temperature,
+                "max_tokens": self.config.max_tokens,
+            })
+        };
+        exchange.request = body(redacted);
+        let t = Instant::now();
+        let CallOutcome { result, attempts } = self.client.complete(&body(parts)).await;
+        exchange.latency_ms = t.elapsed().as_secs_f64() * 1e3;
+        exchange.attempts = attempts;
+        match result {
+            Ok(Completion { text, finish_reason, usage, .. }) => {
+                // Points in the original frame's pixels: the 0-1000 scale is the same on
+                // the scaled image.
+                let infos: Vec<ImageInfo> = images
+                    .iter()
+                    .map(|i| {
+                        let info = if i.current {
+                            ImageInfo::current(i.rgb.width_px, i.rgb.height_px)
+                        } else {
+                            ImageInfo::context(i.rgb.width_px, i.rgb.height_px)
+                        };
+                        match i.stamp_s {
+                            Some(s) => info.with_stamp_s(s),
+                            None => info,
+                        }
+                    })
+                    .collect();
+                let parsed = parse_answer(&text, &infos);
+                if let Some(first) = parsed.points.first() {
+                    let (used, unused): (Vec<_>, Vec<_>) =
+                        parsed.points.iter().partition(|p| p.object_id == first.object_id && p.image == first.image);
+                    exchange.used = used.iter().map(|p| p.point).collect();
+                    exchange.unused = unused.iter().map(|p| p.point).collect();
+                    exchange.outcome = ExchangeOutcome::Points;
+                } else if parsed.none {
+                    exchange.outcome = ExchangeOutcome::None;
+                } else {
+                    exchange.outcome = ExchangeOutcome::NoUsablePoint;
+                    let why = if parsed.dropped.is_empty() {
+                        "no point".to_owned()
+                    } else {
+                        let reasons: Vec<String> = parsed.dropped.iter().map(|d| format!("{:?}", d.reason)).collect();
+                        format!("no point on the current image ({} dropped: {})", reasons.len(), reasons.join(", "))
+                    };
+                    exchange.error = Some(why);
+                }
+                exchange.answer = Some(text);
+                exchange.finish_reason = finish_reason;
+                exchange.usage = usage;
+                exchange.parsed = Some(parsed);
+            }
+            Err(e) => {
+                let tries = exchange.attempts.len();
+                exchange.error = Some(format!("{e} (after {tries} attempt{})", if tries == 1 { "" } else { "s" }));
+            }
+        }
+        exchange
+    }
+}
+
+fn clip(text: &str, n: usize) -> String {
+    match text.char_indices().nth(n) {
+        Some((at, _)) => format!("{}...", &text[..at]),
+        None => text.to_owned(),
+    }
+}
+
+#[async_trait]
+impl Planner for Molmo2Planner {
+    fn name(&self) -> String {
+        "molmo2".into()
+    }
+
+    async fn select(&mut self, request: &SelectRequest<'_>) -> Result<SelectAnswer, PlannerError> {
+        let mut images: Vec<PromptImage<'_>> = request
+            .context
+            .iter()
+            .map(|c| PromptImage { rgb: &c.frame.rgb, label: c.label, stamp_s: Some(c.stamp_s), current: false })
+            .collect();
+        images.push(PromptImage {
+            rgb: &request.frame.rgb,
+            label: "current",
+            stamp_s: Some(request.frame.header.stamp_s),
+            current: true,
+        });
+        let mut selections = Vec::new();
+        let mut raw = Vec::new();
+        for query in request.queries {
+            let exchange = self.ask(&images, query, request.instruction).await;
+            tracing::debug!(role = query.role, outcome = ?exchange.outcome, latency_ms = exchange.latency_ms, "molmo2");
+            let answer = exchange.answer.clone().unwrap_or_default();
+            raw.push(format!("{}: {}", query.role, answer));
+            let failure = match exchange.outcome {
+                ExchangeOutcome::Points => {
+                    selections.push(Selection { role: query.role.clone(), points: exchange.used.clone(), none: false });
+                    None
+                }
+                ExchangeOutcome::None => {
+                    selections.push(Selection { role: query.role.clone(), points: Vec::new(), none: true });
+                    None
+                }
+                ExchangeOutcome::NoUsablePoint => Some(format!(
+                    "{}: {}: `{}`",
+                    query.role,
+                    exchange.error.as_deref().unwrap_or("no usable point"),
+                    clip(&answer, 200)
+                )),
+                ExchangeOutcome::Failed => Some(format!(
+                    "{}: {}: {}",
+                    query.role,
+                    self.client.endpoint(),
+                    exchange.error.as_deref().unwrap_or("failed")
+                )),
+            };
+            self.transcript.push(exchange);
+            if let Some(message) = failure {
+                return Err(PlannerError::Failed { planner: self.name(), message });
+            }
+        }
+        Ok(SelectAnswer { selections, raw: raw.join("\n") })
+    }
+
+    fn take_transcript(&mut self) -> Vec<serde_json::Value> {
+        self.transcript.drain(..).map(|e| serde_json::to_value(e).unwrap_or_default()).collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+
+    use super::*;
+
+    #[test]
+    fn images_are_scaled_and_encoded_as_configured() {
+        let mut rgb = Rgb8Image::filled(640, 480, 30);
+        rgb.put(10, 10, [255, 0, 0]);
+        let mut config = Molmo2Config::for_url("http://h");
+        let png = encode(&rgb, &config).unwrap();
+        assert!(png.data_url.starts_with("data:image/png;base64,"));
+        assert_eq!((png.width_px, png.height_px), (640, 480));
+        config.image.encoding = ImageEncoding::Jpeg;
+        config.image.max_side_px = 320;
+        let jpeg = encode(&rgb, &config).unwrap();
+        assert!(jpeg.data_url.starts_with("data:image/jpeg;base64,"));
+        assert_eq!((jpeg.width_px, jpeg.height_px), (320, 240));
+        let b64 = jpeg.data_url.split_once(',').unwrap().1;
+        let bytes = base64::engine::general_purpose::STANDARD.decode(b64).unwrap();
+        let back = image::load_from_memory(&bytes).unwrap();
+        assert_eq!((back.width(), back.height()), (320, 240));
+    }
+
+    #[test]
+    fn captions_say_which_image_and_when() {
+        let rgb = Rgb8Image::filled(4, 4, 0);
+        let start = PromptImage { rgb: &rgb, label: "start", stamp_s: Some(0.0), current: false };
+        let now = PromptImage { rgb: &rgb, label: "current", stamp_s: Some(12.34), current: true };
+        assert_eq!(
+            caption(1, &start, Some(12.34)),
+            "Image 1 is an earlier image (`start`), taken at t = 0.0 s (12.3 s before the current image)."
+        );
+        assert_eq!(caption(2, &now, Some(12.34)), "Image 2 is the current image, taken at t = 12.3 s.");
+    }
+
+    #[test]
+    fn a_bad_argument_is_named() {
+        let e = Molmo2Planner::from_arg(None).unwrap_err().to_string();
+        assert!(e.contains("molmo2=http://"), "{e}");
+        let e = Molmo2Planner::from_arg(Some("/nope/molmo2.toml")).unwrap_err().to_string();
+        assert!(e.contains("/nope/molmo2.toml") && e.contains("cannot read"), "{e}");
+        let p = Molmo2Planner::from_arg(Some("http://127.0.0.1:9")).unwrap();
+        assert_eq!(p.client.endpoint(), "http://127.0.0.1:9/v1/chat/completions");
+    }
+}
