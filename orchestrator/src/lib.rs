@@ -5,7 +5,9 @@
 //! links `gam-sim` solely to host the embedded world server in its own process.
 
 pub mod bus_args;
+pub mod chart;
 pub mod episode;
 pub mod evaluator;
 pub mod executor;
+pub mod html;
 pub mod report;

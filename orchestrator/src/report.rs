@@ -469,14 +469,19 @@ fn average(tasks: &[TaskReport]) -> Average {
     Average { id, ood, retention }
 }
 
-/// Writes `report.json` (pretty, trailing newline), `report.md` and `report.csv` into `dir`,
-/// creating it if needed.
+/// Writes `report.json` (pretty, trailing newline), `report.md`, `report.csv`,
+/// `report.svg` (the chart, [`crate::chart`]) and `report.html` (the page, with the
+/// episode records under `dir`, [`crate::html`]) into `dir`, creating it if needed.
 pub fn write_all(report: &Report, dir: &Path) -> Result<(), ReportError> {
     std::fs::create_dir_all(dir).map_err(|source| ReportError::Io { path: dir.to_path_buf(), source })?;
+    let svg = crate::chart::render_svg(&[(String::new(), report)])?;
+    let html = crate::html::render_html(report, &svg, dir)?;
     let files = [
         ("report.json", render_json(report)?),
         ("report.md", render_markdown(report)),
         ("report.csv", render_csv(report)),
+        ("report.svg", svg),
+        ("report.html", html),
     ];
     for (name, content) in files {
         let path = dir.join(name);
@@ -1044,10 +1049,13 @@ mod tests {
     }
 
     #[test]
-    fn write_all_writes_three_files() {
+    fn write_all_writes_every_file() {
         let report = build(&fixture(), &meta());
         let dir = temp_path("out");
         write_all(&report, &dir).unwrap();
+        let svg = std::fs::read_to_string(dir.join("report.svg")).unwrap();
+        let html = std::fs::read_to_string(dir.join("report.html")).unwrap();
+        assert!(svg.starts_with("<svg") && html.contains(&svg), "the page holds the chart");
         let json_text = std::fs::read_to_string(dir.join("report.json")).unwrap();
         let md = std::fs::read_to_string(dir.join("report.md")).unwrap();
         let csv = std::fs::read_to_string(dir.join("report.csv")).unwrap();
@@ -1100,5 +1108,59 @@ mod tests {
             "side_by_side",
             render_side_by_side(&[("run-scripted".to_string(), base), ("run-molmo2".to_string(), other)])
         );
+    }
+
+    /// The text of every `<text>` element of an SVG, in order.
+    fn svg_texts(svg: &str) -> Vec<String> {
+        svg.split("<text")
+            .skip(1)
+            .filter_map(|t| t.split_once('>')?.1.split_once("</text>"))
+            .map(|(t, _)| t.trim().to_owned())
+            .collect()
+    }
+
+    #[test]
+    fn snapshot_report_svg() {
+        let report = build(&fixture(), &meta());
+        let svg = crate::chart::render_svg(&[(String::new(), &report)]).unwrap();
+        // One name per task and the average; two bars (ID, OOD) per task and average.
+        let texts = svg_texts(&svg);
+        for t in &report.tasks {
+            assert!(texts.contains(&t.task), "{}: {texts:?}", t.task);
+        }
+        assert!(texts.iter().any(|t| t == "average") && texts.iter().any(|t| t.starts_with("retention ")), "{texts:?}");
+        let bars = svg.matches("<rect").count();
+        assert!(bars >= 2 * (report.tasks.len() + 1), "{bars} rects");
+        insta::assert_snapshot!("report_svg", svg);
+    }
+
+    #[test]
+    fn snapshot_report_html() {
+        let report = build(&fixture(), &meta());
+        let svg = crate::chart::render_svg(&[(String::new(), &report)]).unwrap();
+        let html = crate::html::render_html(&report, &svg, Path::new("/nonexistent-run-dir")).unwrap();
+        assert_eq!(html.matches("<tr class=\"task\">").count(), report.tasks.len());
+        assert_eq!(html.matches("<tr class=\"episode\"").count(), report.episodes.len());
+        // The chart is inline; it is already held by the SVG snapshot.
+        let (before, rest) = html.split_once("<figure id=\"chart\">").unwrap();
+        let (_, after) = rest.split_once("</figure>").unwrap();
+        insta::assert_snapshot!("report_html", format!("{before}<figure id=\"chart\">[report.svg]</figure>{after}"));
+    }
+
+    #[test]
+    fn snapshot_side_by_side_svg() {
+        let base = build(&fixture(), &meta());
+        let other = build(
+            &fixture().into_iter().filter(|e| e.task == "sort-bowls").collect::<Vec<_>>(),
+            &RunMeta { planner: "molmo2".into(), ..meta() },
+        );
+        let svg = crate::chart::render_svg(&[("run-scripted".to_string(), &base), ("run-molmo2".to_string(), &other)])
+            .unwrap();
+        let texts = svg_texts(&svg);
+        assert!(
+            texts.iter().any(|t| t == "run-scripted ID") && texts.iter().any(|t| t == "run-molmo2 OOD"),
+            "{texts:?}"
+        );
+        insta::assert_snapshot!("side_by_side_svg", svg);
     }
 }

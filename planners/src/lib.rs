@@ -408,10 +408,10 @@ mod tests {
     #[test]
     fn unknown_planners_list_the_known_ones() {
         let r = Registry::default();
-        assert_eq!(r.names(), vec!["amnesic", "oracle", "replay", "vision", "zenoh"]);
+        assert_eq!(r.names(), vec!["amnesic", "molmo2", "oracle", "replay", "vision", "zenoh"]);
         assert!(!r.makers.contains_key("nope"));
         let err = PlannerError::Unknown { name: "nope".into(), known: r.names().join(", ") };
-        assert_eq!(err.to_string(), "unknown planner `nope` (known: amnesic, oracle, replay, vision, zenoh)");
+        assert_eq!(err.to_string(), "unknown planner `nope` (known: amnesic, molmo2, oracle, replay, vision, zenoh)");
     }
 
     #[test]

@@ -43,7 +43,8 @@ fn same_seed_same_report_bytes() {
     assert_eq!(report["tasks"][0]["steps_per_trial"], 4);
     assert_eq!(report["tasks"][0]["id"]["trials"], 2);
     assert_eq!(report["episodes"].as_array().unwrap().len(), 3);
-    for f in ["report.md", "report.csv", "episodes.jsonl", "episodes/sort_into_bowls_id_000/episode.json"] {
+    for f in ["report.md", "report.csv", "report.svg", "episodes.jsonl", "episodes/sort_into_bowls_id_000/episode.json"]
+    {
         assert!(a.join(f).exists(), "{f}");
     }
     // Replaying the recorded selections re-runs the episodes exactly.
@@ -168,9 +169,19 @@ fn uncover_needs_memory() {
         (r["tasks"][0]["id"]["step_completion"].as_f64().unwrap(), d)
     };
     let (with_memory, d) = rate("oracle");
-    let (without, _) = rate("amnesic");
+    let (without, d_amnesic) = rate("amnesic");
     assert!(with_memory >= 0.99, "the planner that remembers: {with_memory}");
     assert!(without < 0.5, "the planner that ignores memory: {without}");
+    // `gam report` side by side: one pair of bars per run in the chart.
+    let side = d.parent().unwrap().join("side-by-side");
+    let out = gam(&["report", d.to_str().unwrap(), d_amnesic.to_str().unwrap(), "--out", side.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let svg = std::fs::read_to_string(side.join("report.svg")).unwrap();
+    let md = std::fs::read_to_string(side.join("report.md")).unwrap();
+    for run in [&d, &d_amnesic] {
+        let name = run.file_name().unwrap().to_string_lossy();
+        assert!(svg.contains(&format!("{name} ID")) && md.contains(name.as_ref()), "{name} missing: {svg}");
+    }
     // The request of step 1 carried the first keyframe as context.
     let rec: serde_json::Value =
         serde_json::from_slice(&std::fs::read(d.join("episodes/uncover_rgb_id_000/episode.json")).unwrap()).unwrap();

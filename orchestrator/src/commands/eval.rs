@@ -90,9 +90,19 @@ pub struct RunArgs {
 
 #[derive(Debug, clap::Args)]
 pub struct ReportArgs {
-    /// Run directories (each with episodes.jsonl).
+    /// Run directories (each with episodes.jsonl); each gets its reports rebuilt.
     #[arg(required = true)]
     pub dirs: Vec<PathBuf>,
+    /// With several directories: where the side-by-side report.md and report.svg (one
+    /// group of bars per run) go.
+    #[arg(long, value_name = "DIR", default_value = "report-side-by-side")]
+    pub out: PathBuf,
+}
+
+/// The chart of several runs, one pair of bars per run in every group.
+fn side_by_side_svg(runs: &[(String, report::Report)]) -> Result<String> {
+    let refs: Vec<(String, &report::Report)> = runs.iter().map(|(l, r)| (l.clone(), r)).collect();
+    Ok(gam_orchestrator::chart::render_svg(&refs)?)
 }
 
 fn parse_variant(s: &str) -> Result<Variant, String> {
@@ -202,8 +212,10 @@ pub fn eval(args: EvalArgs) -> Result<()> {
     let text = report::render_side_by_side(&runs);
     let path = args.out.join("ablation.md");
     std::fs::write(&path, &text).with_context(|| format!("writing {}", path.display()))?;
+    let svg_path = args.out.join("ablation.svg");
+    std::fs::write(&svg_path, side_by_side_svg(&runs)?).with_context(|| format!("writing {}", svg_path.display()))?;
     println!("{text}");
-    println!("ablation: side-by-side report in {}", path.display());
+    println!("ablation: side-by-side report in {} and {}", path.display(), svg_path.display());
     Ok(())
 }
 
@@ -318,7 +330,18 @@ pub fn report_cmd(args: ReportArgs) -> Result<()> {
     if runs.len() == 1 {
         println!("{}", report::render_markdown(&runs[0].1));
     } else {
-        println!("{}", report::render_side_by_side(&runs));
+        let text = report::render_side_by_side(&runs);
+        std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+        for (name, content) in [("report.md", text.clone()), ("report.svg", side_by_side_svg(&runs)?)] {
+            let path = args.out.join(name);
+            std::fs::write(&path, content).with_context(|| format!("writing {}", path.display()))?;
+        }
+        println!("{text}");
+        println!(
+            "side by side: {} and {}",
+            args.out.join("report.md").display(),
+            args.out.join("report.svg").display()
+        );
     }
     Ok(())
 }
