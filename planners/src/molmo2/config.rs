@@ -18,6 +18,7 @@
 //! retries = 3                         # after the first attempt
 //! backoff_initial_s = 0.5             # doubled per retry, equal jitter
 //! backoff_max_s = 8.0
+//! # ca_file = "/etc/gam/lab-ca.pem"  # extra root certificates for https://
 //!
 //! [auth]
 //! api_key_env = "GAM_MOLMO2_API_KEY"  # used when set and not empty
@@ -102,11 +103,21 @@ pub struct HttpConfig {
     pub retries: u32,
     pub backoff_initial_s: f64,
     pub backoff_max_s: f64,
+    /// A PEM file of extra root certificates for an `https://` server whose certificate
+    /// is not signed by a public authority (a lab's own CA); the public roots stay trusted.
+    pub ca_file: Option<PathBuf>,
 }
 
 impl Default for HttpConfig {
     fn default() -> Self {
-        Self { connect_timeout_s: 5.0, request_timeout_s: 60.0, retries: 3, backoff_initial_s: 0.5, backoff_max_s: 8.0 }
+        Self {
+            connect_timeout_s: 5.0,
+            request_timeout_s: 60.0,
+            retries: 3,
+            backoff_initial_s: 0.5,
+            backoff_max_s: 8.0,
+            ca_file: None,
+        }
     }
 }
 

@@ -186,11 +186,22 @@ fn parse_completion(body: &str) -> Result<Completion, ChatError> {
 
 impl ChatClient {
     pub fn new(endpoint: &str, http: &HttpConfig, key: Option<ApiKey>) -> Result<Self, String> {
-        let client = reqwest::Client::builder()
+        let mut builder = reqwest::Client::builder()
             .connect_timeout(Duration::from_secs_f64(http.connect_timeout_s))
-            .timeout(Duration::from_secs_f64(http.request_timeout_s))
-            .build()
-            .map_err(|e| format!("cannot build the HTTP client: {e}"))?;
+            .timeout(Duration::from_secs_f64(http.request_timeout_s));
+        if let Some(path) = &http.ca_file {
+            let pem =
+                std::fs::read(path).map_err(|e| format!("`http.ca_file` {}: cannot read: {e}", path.display()))?;
+            let certs = reqwest::Certificate::from_pem_bundle(&pem)
+                .map_err(|e| format!("`http.ca_file` {}: not PEM certificates: {e}", path.display()))?;
+            if certs.is_empty() {
+                return Err(format!("`http.ca_file` {}: holds no certificate", path.display()));
+            }
+            for cert in certs {
+                builder = builder.add_root_certificate(cert);
+            }
+        }
+        let client = builder.build().map_err(|e| format!("cannot build the HTTP client: {e}"))?;
         Ok(Self { endpoint: endpoint.to_owned(), client, key, http: http.clone() })
     }
 
@@ -338,6 +349,21 @@ mod tests {
             assert!(c.backoff_s(1, Some(4.0)) >= 4.0);
             assert!(c.backoff_s(1, Some(600.0)) <= 0.5, "a long Retry-After is not waited for");
         }
+    }
+
+    #[test]
+    fn a_bad_ca_file_is_named() {
+        let dir = std::env::temp_dir().join(format!("gam-ca-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let missing = HttpConfig { ca_file: Some(dir.join("nope.pem")), ..HttpConfig::default() };
+        let e = ChatClient::new("https://h/v1/chat/completions", &missing, None).unwrap_err();
+        assert!(e.contains("http.ca_file") && e.contains("nope.pem") && e.contains("cannot read"), "{e}");
+        let file = dir.join("empty.pem");
+        std::fs::write(&file, "not a certificate\n").unwrap();
+        let empty = HttpConfig { ca_file: Some(file), ..HttpConfig::default() };
+        let e = ChatClient::new("https://h/v1/chat/completions", &empty, None).unwrap_err();
+        assert!(e.contains("http.ca_file") && e.contains("empty.pem"), "{e}");
+        let _ = std::fs::remove_dir_all(&dir);
     }
 
     #[test]
