@@ -81,9 +81,21 @@ fn role_colour(role: &str) -> [u8; 3] {
     }
 }
 
-/// Draws a ring with a cross; hand-written because a drawing crate would bring a large
-/// dependency tree for these few pixels.
-fn mark(img: &mut image::RgbImage, x: f64, y: f64, colour: [u8; 3]) {
+/// The shape of a point marker: a cross with arms to `arm_px` (a hole of `gap_px` in the
+/// middle) and rings of these radii.
+#[derive(Debug, Clone, Copy)]
+pub struct Mark {
+    pub arm_px: i64,
+    pub gap_px: i64,
+    pub ring_radii_px: &'static [f64],
+}
+
+/// The marker of the thumbnails.
+const THUMB_MARK: Mark = Mark { arm_px: 5, gap_px: 0, ring_radii_px: &[4.0] };
+
+/// Draws a marker at (`x`, `y`) px; hand-written because a drawing crate (imageproc)
+/// would bring a large dependency tree for these few pixels.
+pub fn mark(img: &mut image::RgbImage, x: f64, y: f64, colour: [u8; 3], shape: Mark) {
     let (w, h) = (i64::from(img.width()), i64::from(img.height()));
     let (cx, cy) = (x.round() as i64, y.round() as i64);
     let mut put = |x: i64, y: i64| {
@@ -91,13 +103,17 @@ fn mark(img: &mut image::RgbImage, x: f64, y: f64, colour: [u8; 3]) {
             img.put_pixel(x as u32, y as u32, image::Rgb(colour));
         }
     };
-    for d in -5..=5i64 {
-        put(cx + d, cy);
-        put(cx, cy + d);
+    for d in -shape.arm_px..=shape.arm_px {
+        if shape.gap_px == 0 || d.abs() > shape.gap_px {
+            put(cx + d, cy);
+            put(cx, cy + d);
+        }
     }
-    for step in 0..48 {
-        let a = f64::from(step) / 48.0 * std::f64::consts::TAU;
-        put(cx + (4.0 * a.cos()).round() as i64, cy + (4.0 * a.sin()).round() as i64);
+    for step in 0..96 {
+        let a = f64::from(step) / 96.0 * std::f64::consts::TAU;
+        for r in shape.ring_radii_px {
+            put(cx + (r * a.cos()).round() as i64, cy + (r * a.sin()).round() as i64);
+        }
     }
 }
 
@@ -109,7 +125,7 @@ fn thumbnail(png: &Path, points: &[Point]) -> Option<String> {
     let h = ((f64::from(img.height()) * scale).round() as u32).max(1);
     let mut small = image::imageops::resize(&img, THUMB_WIDTH_PX, h, image::imageops::FilterType::Triangle);
     for (role, x, y) in points {
-        mark(&mut small, (x + 0.5) * scale - 0.5, (y + 0.5) * scale - 0.5, role_colour(role));
+        mark(&mut small, (x + 0.5) * scale - 0.5, (y + 0.5) * scale - 0.5, role_colour(role), THUMB_MARK);
     }
     let mut buf = Cursor::new(Vec::new());
     small.write_with_encoder(image::codecs::jpeg::JpegEncoder::new_with_quality(&mut buf, THUMB_JPEG_QUALITY)).ok()?;

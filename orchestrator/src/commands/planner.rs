@@ -5,8 +5,12 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use gam_core::planner_wire::{QueryForm, TargetQuery};
-use gam_core::{PixelPoint, Rgb8Image};
+use gam_core::Rgb8Image;
+use gam_orchestrator::html::{mark, Mark};
 use gam_planners::molmo2::{Exchange, Molmo2Planner, PromptImage};
+
+/// A marker that stays visible on a full-size frame.
+const PROBE_MARK: Mark = Mark { arm_px: 9, gap_px: 2, ring_radii_px: &[6.0, 7.0] };
 
 #[derive(Debug, clap::Args)]
 pub struct ProbeArgs {
@@ -39,30 +43,6 @@ fn load_rgb(path: &Path) -> Result<Rgb8Image> {
     let img = image::open(path).with_context(|| format!("reading the image {}", path.display()))?.to_rgb8();
     let (w, h) = img.dimensions();
     Ok(Rgb8Image::from_raw(w, h, img.into_raw())?)
-}
-
-/// Draws a ring with a cross at `p`; hand-written because a drawing crate (imageproc)
-/// would bring a large dependency tree for these few pixels.
-fn mark(img: &mut image::RgbImage, p: PixelPoint, color: [u8; 3]) {
-    let (w, h) = (img.width() as i64, img.height() as i64);
-    let (cx, cy) = (p.x_px.round() as i64, p.y_px.round() as i64);
-    let mut put = |x: i64, y: i64| {
-        if (0..w).contains(&x) && (0..h).contains(&y) {
-            img.put_pixel(x as u32, y as u32, image::Rgb(color));
-        }
-    };
-    for d in -9..=9i64 {
-        if d.abs() > 2 {
-            put(cx + d, cy);
-            put(cx, cy + d);
-        }
-    }
-    for step in 0..96 {
-        let a = f64::from(step) / 96.0 * std::f64::consts::TAU;
-        for r in [6.0, 7.0] {
-            put(cx + (r * a.cos()).round() as i64, cy + (r * a.sin()).round() as i64);
-        }
-    }
 }
 
 #[allow(clippy::print_stdout)]
@@ -153,10 +133,10 @@ pub fn probe(args: ProbeArgs) -> Result<()> {
     let mut img = image::RgbImage::from_raw(current.width_px, current.height_px, current.data.clone())
         .context("the current image's buffer")?;
     for p in &exchange.used {
-        mark(&mut img, *p, [255, 0, 255]);
+        mark(&mut img, p.x_px, p.y_px, [255, 0, 255], PROBE_MARK);
     }
     for p in &exchange.unused {
-        mark(&mut img, *p, [0, 255, 255]);
+        mark(&mut img, p.x_px, p.y_px, [0, 255, 255], PROBE_MARK);
     }
     let out = args.out.clone().unwrap_or_else(|| args.image.with_extension("points.png"));
     img.save(&out).with_context(|| format!("writing {}", out.display()))?;

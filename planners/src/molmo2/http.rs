@@ -150,11 +150,7 @@ struct Part {
 }
 
 fn clip(text: &str) -> String {
-    let t = text.trim();
-    match t.char_indices().nth(BODY_CLIP) {
-        Some((at, _)) => format!("{}...", &t[..at]),
-        None => t.to_owned(),
-    }
+    super::ellipsize(text.trim(), BODY_CLIP)
 }
 
 /// The message of an OpenAI-style error body (`{"error": {"message": ..}}`, vLLM's

@@ -15,3 +15,11 @@ pub use parse::{
     ImagePoints, Molmo2Tag, ParsedAnswer,
 };
 pub use planner::{Exchange, ExchangeOutcome, Molmo2Planner, PromptImage, SentImage};
+
+/// `text` cut to at most `max_chars` characters, with `...` when cut (for messages).
+pub(crate) fn ellipsize(text: &str, max_chars: usize) -> String {
+    match text.char_indices().nth(max_chars) {
+        Some((at, _)) => format!("{}...", &text[..at]),
+        None => text.to_owned(),
+    }
+}

@@ -200,6 +200,26 @@ impl Molmo2Planner {
 
     /// Asks for one target on `images` (the current one among them) and reads the answer.
     pub async fn ask(&self, images: &[PromptImage<'_>], query: &TargetQuery, instruction: &str) -> Exchange {
+        self.ask_encoded(images, &self.encode_all(images), query, instruction).await
+    }
+
+    /// Every image encoded for its data URL; the error names the first that fails.
+    fn encode_all(&self, images: &[PromptImage<'_>]) -> Result<Vec<Encoded>, String> {
+        images
+            .iter()
+            .enumerate()
+            .map(|(i, image)| encode(image.rgb, &self.config).map_err(|e| format!("image {}: {e}", i + 1)))
+            .collect()
+    }
+
+    /// [`Self::ask`] with the images already encoded (once per step, for all its queries).
+    async fn ask_encoded(
+        &self,
+        images: &[PromptImage<'_>],
+        encoded: &Result<Vec<Encoded>, String>,
+        query: &TargetQuery,
+        instruction: &str,
+    ) -> Exchange {
         let current = images.iter().position(|i| i.current).map_or(images.len(), |i| i + 1);
         let current_stamp_s = images.iter().find(|i| i.current).and_then(|i| i.stamp_s);
         let template = self.config.prompts.get(query.form);
@@ -226,22 +246,22 @@ impl Molmo2Planner {
             outcome: ExchangeOutcome::Failed,
             error: None,
         };
+        let encoded = match encoded {
+            Ok(e) => e,
+            Err(e) => {
+                exchange.error = Some(e.clone());
+                return exchange;
+            }
+        };
         let mut parts = Vec::new();
         let mut redacted = Vec::new();
         let mut texts = Vec::new();
-        for (i, image) in images.iter().enumerate() {
+        for (i, (image, encoded)) in images.iter().zip(encoded).enumerate() {
             let index = i + 1;
-            let encoded = match encode(image.rgb, &self.config) {
-                Ok(e) => e,
-                Err(e) => {
-                    exchange.error = Some(format!("image {index}: {e}"));
-                    return exchange;
-                }
-            };
             let text = caption(index, image, current_stamp_s);
             parts.push(serde_json::json!({"type": "text", "text": text}));
             redacted.push(serde_json::json!({"type": "text", "text": text}));
-            parts.push(serde_json::json!({"type": "image_url", "image_url": {"url": encoded.data_url}}));
+            parts.push(serde_json::json!({"type": "image_url", "image_url": {"url": &encoded.data_url}}));
             redacted.push(serde_json::json!({"type": "image_url", "image_url": {"url": format!("<image {index}>")}}));
             exchange.images.push(SentImage {
                 index,
@@ -326,13 +346,6 @@ impl Molmo2Planner {
     }
 }
 
-fn clip(text: &str, n: usize) -> String {
-    match text.char_indices().nth(n) {
-        Some((at, _)) => format!("{}...", &text[..at]),
-        None => text.to_owned(),
-    }
-}
-
 #[async_trait]
 impl Planner for Molmo2Planner {
     fn name(&self) -> String {
@@ -351,10 +364,11 @@ impl Planner for Molmo2Planner {
             stamp_s: Some(request.frame.header.stamp_s),
             current: true,
         });
+        let encoded = self.encode_all(&images);
         let mut selections = Vec::new();
         let mut raw = Vec::new();
         for query in request.queries {
-            let exchange = self.ask(&images, query, request.instruction).await;
+            let exchange = self.ask_encoded(&images, &encoded, query, request.instruction).await;
             tracing::debug!(role = query.role, outcome = ?exchange.outcome, latency_ms = exchange.latency_ms, "molmo2");
             let answer = exchange.answer.clone().unwrap_or_default();
             raw.push(format!("{}: {}", query.role, answer));
@@ -371,7 +385,7 @@ impl Planner for Molmo2Planner {
                     "{}: {}: `{}`",
                     query.role,
                     exchange.error.as_deref().unwrap_or("no usable point"),
-                    clip(&answer, 200)
+                    super::ellipsize(&answer, 200)
                 )),
                 ExchangeOutcome::Failed => Some(format!(
                     "{}: {}: {}",
