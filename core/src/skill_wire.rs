@@ -6,7 +6,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::camera::Intrinsics;
 use crate::geometry::{Box2, OrientedBox3, PixelPoint};
-use crate::wire::RobotState;
+use crate::wire::{ActionTarget, RobotState};
 
 /// Target roles a skill goal may use.
 pub const ROLES: [&str; 2] = ["object", "destination"];
@@ -68,6 +68,10 @@ pub struct SkillGoal {
     /// Cancel a running goal and start this one instead of being refused.
     #[serde(default)]
     pub preempt: bool,
+    /// Put the object point clouds the skill cropped into every feedback (for
+    /// recordings; about 12 KB of points per object and chunk). Off by default.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub report_clouds: bool,
 }
 
 /// Where the skill is in its sub-task.
@@ -106,6 +110,14 @@ pub struct PromptPoint {
     pub visible: bool,
 }
 
+/// The cropped point cloud of one target, as the observation builder sampled it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ObjectCloud {
+    pub role: String,
+    /// Sampled points in the robot base frame, metres.
+    pub points_base: Vec<[f32; 3]>,
+}
+
 /// One feedback message, sent after every executed chunk.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SkillFeedback {
@@ -116,7 +128,15 @@ pub struct SkillFeedback {
     pub prompts: Vec<PromptPoint>,
     /// The frame the chunk was computed from.
     pub frame_seq: u64,
+    /// The robot state after the chunk.
     pub state: RobotState,
+    /// The targets executed for this chunk, one per control period, in order (the
+    /// first `n_exec` of the head's chunk).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub executed: Vec<ActionTarget>,
+    /// The cropped object clouds, when the goal asked for them (`report_clouds`).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub clouds: Vec<ObjectCloud>,
 }
 
 /// Why a goal failed.

@@ -4,10 +4,11 @@
 //! frame with the robot state it was taken at, labelled `start`, `step:<id>:end`, ...)
 //! under a bounded budget, and an ordered log of text records ([`Entry`]: planner
 //! requests and answers, tracker reinits, skill goals, feedback and results, scripted
-//! events, step outcomes, notes). It runs nothing and talks to no one: the orchestrator
-//! feeds it, the planners read context frames from it, and at episode end it is written
-//! under the run directory ([`EpisodeMemory::save`]) and can be read back
-//! ([`EpisodeMemory::load`]).
+//! events, step outcomes, notes). It talks to no one: the orchestrator feeds it, the
+//! planners read context frames from it, and at episode end it is written under the run
+//! directory ([`EpisodeMemory::save`]) and can be read back ([`EpisodeMemory::load`]).
+//! With a [`recording::Recorder`] attached, everything it sees also goes to the
+//! episode's rerun recording (`.rrd`), written by a thread of the recorder's own.
 //!
 //! # Keyframe budget
 //!
@@ -55,6 +56,7 @@
 #![warn(missing_docs)]
 
 mod persist;
+pub mod recording;
 
 use serde::{Deserialize, Serialize};
 
@@ -337,6 +339,8 @@ pub struct EpisodeMemory {
     entries: Vec<RecordedEntry>,
     next_seq: u64,
     stamp_s: f64,
+    /// Where everything seen is also recorded (a rerun `.rrd`), when attached.
+    recorder: Option<recording::Recorder>,
 }
 
 impl EpisodeMemory {
@@ -350,7 +354,34 @@ impl EpisodeMemory {
             entries: Vec::new(),
             next_seq: 0,
             stamp_s: 0.0,
+            recorder: None,
         }
+    }
+
+    /// Records everything the memory sees from now on with `recorder` as well (see
+    /// [`recording`]): entries, keyframes, robot states and [`Self::observe_frame`] frames.
+    pub fn attach_recorder(&mut self, recorder: recording::Recorder) {
+        self.recorder = Some(recorder);
+    }
+
+    /// Whether a recorder is attached.
+    pub fn is_recording(&self) -> bool {
+        self.recorder.is_some()
+    }
+
+    /// A camera frame that is not a keyframe (a planner's frame, a frame after a skill
+    /// chunk): the memory keeps nothing of it; an attached recorder logs it, with its
+    /// depth when `with_depth`.
+    pub fn observe_frame(&mut self, frame: Frame, with_depth: bool) {
+        if let Some(r) = &self.recorder {
+            r.frame(frame, with_depth);
+        }
+    }
+
+    /// Detaches the recorder and finishes its recording (flushes the file, stops the
+    /// writer). `None` when no recorder was attached.
+    pub fn finish_recording(&mut self) -> Option<Result<recording::RecordingStats, recording::RecordingError>> {
+        self.recorder.take().map(|r| r.finish())
     }
 
     /// The episode's id.
@@ -371,6 +402,9 @@ impl EpisodeMemory {
     /// Notes a robot state: later entries are stamped with its stamp.
     pub fn observe_state(&mut self, state: &RobotState) {
         self.stamp_s = state.stamp_s;
+        if let Some(r) = &self.recorder {
+            r.state(state);
+        }
     }
 
     /// Adds a keyframe (evicting older ones as the budget requires, see the crate docs),
@@ -379,7 +413,10 @@ impl EpisodeMemory {
     pub fn add_keyframe(&mut self, label: &str, step: Option<&str>, frame: Frame, state: RobotState) -> usize {
         let index = self.next_keyframe_index;
         self.next_keyframe_index += 1;
-        self.observe_state(&state);
+        self.stamp_s = state.stamp_s;
+        if let Some(r) = &self.recorder {
+            r.keyframe(label, &frame, &state);
+        }
         self.make_room_for_one();
         let step = step.map(str::to_string);
         self.keyframes.push(Keyframe {
@@ -414,9 +451,18 @@ impl EpisodeMemory {
 
     /// Appends an entry with the next `seq` and the current stamp. A skill feedback
     /// first advances the stamp to its state's; with `keep_feedback` off it is then dropped.
-    pub fn record(&mut self, entry: Entry) {
+    ///
+    /// An attached recorder gets every entry; the object clouds of a feedback go only
+    /// to it (they are not kept in the memory).
+    pub fn record(&mut self, mut entry: Entry) {
         if let Entry::SkillFeedback { feedback, .. } = &entry {
             self.stamp_s = feedback.state.stamp_s;
+        }
+        if let Some(r) = &self.recorder {
+            r.entry(self.stamp_s, &entry);
+        }
+        if let Entry::SkillFeedback { feedback, .. } = &mut entry {
+            feedback.clouds.clear();
             if !self.config.keep_feedback {
                 return;
             }
@@ -631,6 +677,8 @@ mod tests {
                 prompts: vec![],
                 frame_seq: 3,
                 state: fb_state,
+                executed: vec![],
+                clouds: vec![],
             },
         });
         m.note("after feedback");
@@ -654,6 +702,8 @@ mod tests {
             prompts: vec![],
             frame_seq: 1,
             state: state(1, 3.0),
+            executed: vec![],
+            clouds: vec![],
         };
         m.record(Entry::SkillFeedback { step: "s".into(), feedback });
         m.note("b");
@@ -696,6 +746,7 @@ mod tests {
                 targets: vec![],
                 limits: Default::default(),
                 preempt: false,
+                report_clouds: false,
             },
         };
         assert_eq!(goal.kind(), "skill_goal");

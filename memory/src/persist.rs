@@ -418,6 +418,7 @@ impl EpisodeMemory {
             entries: file.entries,
             next_seq,
             stamp_s: file.stamp_s,
+            recorder: None,
         })
     }
 }

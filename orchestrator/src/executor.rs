@@ -15,6 +15,7 @@ use gam_core::skill_wire::{
 };
 use gam_core::wire::PROTOCOL_VERSION;
 use gam_core::world_client::WorldClient;
+use gam_memory::recording::{Recorder, RecordingError, RecordingTarget};
 use gam_memory::{Entry, EpisodeMemory};
 use gam_planners::{ContextFrame, Planner, SelectRequest};
 use gam_scenarios::{Context, EventTime, OnFailure, Step, Trial};
@@ -37,6 +38,31 @@ pub struct Components {
     pub robot: gam_core::robot::RobotModel,
     /// The world's control period.
     pub control_period_s: f64,
+    /// Where each episode is recorded (rerun `.rrd`, viewer); not recorded when `None`.
+    pub recording: Option<RecordingPlan>,
+}
+
+/// Where episodes are recorded.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct RecordingPlan {
+    /// The run directory: each episode goes to `<run_dir>/episodes/<episode id>/episode.rrd`;
+    /// no file when `None`.
+    pub run_dir: Option<std::path::PathBuf>,
+    /// A rerun viewer to stream to (`rerun+http://HOST:PORT/proxy`).
+    pub connect_url: Option<String>,
+}
+
+impl RecordingPlan {
+    /// The recording target of episode `episode_id`.
+    pub fn target(&self, episode_id: &str) -> RecordingTarget {
+        RecordingTarget {
+            file: self
+                .run_dir
+                .as_ref()
+                .map(|d| d.join("episodes").join(episode_id).join(gam_memory::recording::RECORDING_FILE)),
+            connect_url: self.connect_url.clone(),
+        }
+    }
 }
 
 impl std::fmt::Debug for Components {
@@ -52,6 +78,8 @@ pub enum EpisodeError {
     World(#[from] bus::BusError),
     #[error("evaluator: {0}")]
     Evaluator(String),
+    #[error("{0}")]
+    Recording(#[from] RecordingError),
 }
 
 /// What one episode produced.
@@ -103,6 +131,40 @@ async fn apply_events(
 pub async fn run_episode(trial: &Trial, c: &mut Components, trace: &mut dyn Trace) -> Result<EpisodeRun, EpisodeError> {
     let episode_id = format!("{}_{}_{:03}", trial.task, trial.variant.as_str(), trial.trial);
     let mut memory = EpisodeMemory::new(&episode_id, gam_memory::MemoryConfig::default());
+    if let Some(plan) = &c.recording {
+        let target = plan.target(&episode_id);
+        if !target.is_empty() {
+            memory.attach_recorder(Recorder::start(&episode_id, &target, c.robot.clone(), c.control_period_s)?);
+        }
+    }
+    let result = run_episode_in(trial, c, trace, &episode_id, &mut memory).await;
+    // The recording is finished whatever happened, so that what was logged is kept.
+    if let Some(done) = memory.finish_recording() {
+        match done {
+            Ok(stats) => {
+                if let Some(e) = &stats.first_error {
+                    memory.note(format!("recording: {} log calls failed, the first: {e}", stats.failed_logs));
+                }
+                tracing::debug!(?stats, "recording finished");
+            }
+            Err(e) => {
+                trace.line(&format!("recording: {e}"));
+                memory.note(format!("recording: {e}"));
+            }
+        }
+    }
+    let line = result?;
+    Ok(EpisodeRun { line, memory })
+}
+
+async fn run_episode_in(
+    trial: &Trial,
+    c: &mut Components,
+    trace: &mut dyn Trace,
+    episode_id: &str,
+    memory: &mut EpisodeMemory,
+) -> Result<EpisodeLine, EpisodeError> {
+    let episode_id = episode_id.to_owned();
     let reset = c.world.reset(&trial.scene, trial.seed).await?;
     memory.observe_state(&reset.state);
     let with_instance = wants_instance_ids(c);
@@ -112,7 +174,7 @@ pub async fn run_episode(trial: &Trial, c: &mut Components, trace: &mut dyn Trac
     if let Err(e) = c.planner.begin_episode(&gam_planners::EpisodeInfo { id: episode_id.clone() }).await {
         trace.line(&format!("planner: {e}"));
     }
-    apply_events(c, trial, &EventTime::AfterStart, &mut memory, "start").await?;
+    apply_events(c, trial, &EventTime::AfterStart, memory, "start").await?;
     let objects = trial.object_descriptions();
     let mut lines: Vec<StepLine> = Vec::new();
     let mut done_steps: Vec<(String, bool)> = Vec::new();
@@ -136,8 +198,7 @@ pub async fn run_episode(trial: &Trial, c: &mut Components, trace: &mut dyn Trac
             done_steps.push((step.id.clone(), false));
             continue;
         }
-        apply_events(c, trial, &EventTime::BeforeStep(step.id.clone()), &mut memory, &format!("before:{}", step.id))
-            .await?;
+        apply_events(c, trial, &EventTime::BeforeStep(step.id.clone()), memory, &format!("before:{}", step.id)).await?;
         let mut all_ok = true;
         let mut planner_said_none = false;
         for k in 0..step.scored_count() {
@@ -147,7 +208,7 @@ pub async fn run_episode(trial: &Trial, c: &mut Components, trace: &mut dyn Trac
                 let ok = c.evaluator.score(&c.world, trial, step, k).await.map_err(EpisodeError::Evaluator)?;
                 (ok.0, ok.1.or(Some(StepCause::PlannerNone)), 0)
             } else {
-                let r = run_step(trial, step, &id, k, c, &mut memory, &objects, trace).await?;
+                let r = run_step(trial, step, &id, k, c, memory, &objects, trace).await?;
                 if r.1 == Some(StepCause::PlannerNone) && step.repeat_max.is_some() {
                     planner_said_none = true;
                 }
@@ -185,21 +246,18 @@ pub async fn run_episode(trial: &Trial, c: &mut Components, trace: &mut dyn Trac
         done_steps.push((step.id.clone(), all_ok));
     }
     let sim_time_s = c.world.state().await.map(|s| s.stamp_s).unwrap_or(0.0);
-    Ok(EpisodeRun {
-        line: EpisodeLine {
-            v: EPISODE_LINE_VERSION,
-            task: trial.task.clone(),
-            variant: trial.variant,
-            trial: trial.trial,
-            seed: trial.seed,
-            planner: c.planner.name(),
-            grounder: c.grounder_name.clone(),
-            tracker: c.tracker.clone(),
-            steps: lines,
-            sim_time_s,
-            record: None,
-        },
-        memory,
+    Ok(EpisodeLine {
+        v: EPISODE_LINE_VERSION,
+        task: trial.task.clone(),
+        variant: trial.variant,
+        trial: trial.trial,
+        seed: trial.seed,
+        planner: c.planner.name(),
+        grounder: c.grounder_name.clone(),
+        tracker: c.tracker.clone(),
+        steps: lines,
+        sim_time_s,
+        record: None,
     })
 }
 
@@ -270,6 +328,9 @@ async fn run_step(
         attempts += 1;
         observe_pose(c).await?;
         let frame = c.world.frame(wants_instance_ids(c)).await?;
+        if memory.is_recording() {
+            memory.observe_frame(frame.clone(), true);
+        }
         let context: Vec<gam_memory::Keyframe> = match step.context {
             Context::None => Vec::new(),
             Context::FirstKeyframe => memory.first_keyframe().into_iter().cloned().collect(),
@@ -382,6 +443,7 @@ async fn run_step(
                 .collect(),
             limits: SkillLimits { max_chunks: 60, max_duration_s: step.time_limit_s },
             preempt: false,
+            report_clouds: memory.is_recording(),
         };
         memory.record(Entry::SkillGoal { step: id.into(), goal: goal.clone() });
         let mut unseen_roles: Vec<String> = Vec::new();
@@ -397,6 +459,14 @@ async fn run_step(
                             .collect();
                         memory.observe_state(&f.state);
                         memory.record(Entry::SkillFeedback { step: id.into(), feedback: f });
+                        if memory.is_recording() {
+                            // The frame after the chunk (the world renders it once per
+                            // chunk; the skill's next query gets the same one).
+                            match c.world.frame(false).await {
+                                Ok(frame) => memory.observe_frame(frame, false),
+                                Err(e) => tracing::debug!(error = %e, "no frame for the recording"),
+                            }
+                        }
                     }
                     Ok(GoalEvent::Result(r)) => break Ok(r),
                     Err(e) => break Err(e),

@@ -73,6 +73,8 @@ enum Bench {
     Planner(commands::bench::PlannerArgs),
     /// Time the vision grounder (with the robot self-filter) on the paper scenarios.
     Grounder(commands::bench::GrounderArgs),
+    /// The default suite with and without --record: the overhead of recordings.
+    Record(commands::eval::BenchRecordArgs),
 }
 
 /// Logs to stderr and ignores write errors: a closed stderr (a pipe whose reader left)
@@ -109,6 +111,7 @@ fn main() -> Result<()> {
         Command::Bench { what: Bench::Observation(args) } => commands::bench::observation(args),
         Command::Bench { what: Bench::Planner(args) } => commands::bench::planner(args),
         Command::Bench { what: Bench::Grounder(args) } => commands::bench::grounder(args),
+        Command::Bench { what: Bench::Record(args) } => commands::eval::bench_record(args),
         Command::Demo(args) => commands::demo::run(args),
         Command::Eval(args) => commands::eval::eval(args),
         Command::Run(args) => commands::eval::run(args),

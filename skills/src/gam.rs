@@ -20,7 +20,8 @@ use gam_core::codec;
 use gam_core::keys::KeySpace;
 use gam_core::robot::RobotModel;
 use gam_core::skill_wire::{
-    FailureCause, GroundedTarget, PromptPoint, SkillFeedback, SkillGoal, SkillResult, TrackerAck, TrackerReinit, ROLES,
+    FailureCause, GroundedTarget, ObjectCloud, PromptPoint, SkillFeedback, SkillGoal, SkillResult, TrackerAck,
+    TrackerReinit, ROLES,
 };
 use gam_core::wire::{ErrorCode, ErrorReply, Frame, PROTOCOL_VERSION};
 use gam_core::world_client::WorldClient;
@@ -307,8 +308,9 @@ impl Skill for GamSkill {
                 }
                 HeadOutput::Chunk { targets, phase } => (targets, phase),
             };
-            let n = self.config.n_exec.clamp(1, targets.len().max(1));
-            let reply = match self.world.execute(&targets[..n.min(targets.len())]).await {
+            let n = self.config.n_exec.clamp(1, targets.len().max(1)).min(targets.len());
+            let executed = &targets[..n];
+            let reply = match self.world.execute(executed).await {
                 Ok(r) => r,
                 Err(e) => return internal(&goal, chunk, started, format!("executing the chunk: {e}")),
             };
@@ -336,6 +338,17 @@ impl Skill for GamSkill {
                 prompts: prompts_fb,
                 frame_seq: frame.header.seq,
                 state: reply.state.clone(),
+                executed: executed.to_vec(),
+                clouds: if goal.report_clouds {
+                    slots
+                        .iter()
+                        .zip(&obs.objects)
+                        .filter(|(_, o)| o.present && !o.points_base.is_empty())
+                        .map(|((role, _), o)| ObjectCloud { role: role.clone(), points_base: o.points_base.clone() })
+                        .collect()
+                } else {
+                    Vec::new()
+                },
             });
             prev = state;
         }

@@ -34,6 +34,22 @@ pub fn gam_bin() -> PathBuf {
     .clone()
 }
 
+/// A fresh directory path `gam-test-<name>-<pid>` under the temp dir (removed if it
+/// was there; not created).
+pub fn out_dir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("gam-test-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+/// Runs `gam <args>` to the end with warnings-only logs and returns its output.
+pub fn gam_output(args: &[&str]) -> std::process::Output {
+    match Command::new(gam_bin()).args(args).env("RUST_LOG", "warn").output() {
+        Ok(o) => o,
+        Err(e) => panic!("running {}: {e}", gam_bin().display()),
+    }
+}
+
 /// A loopback TCP port that was free a moment ago.
 pub fn free_port() -> u16 {
     TcpListener::bind("127.0.0.1:0").and_then(|l| l.local_addr()).map(|a| a.port()).unwrap_or(0)

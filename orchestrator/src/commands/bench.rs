@@ -82,6 +82,8 @@ impl gam_skills::action::Skill for EchoSkill {
                 q_rad: gam_core::robot::PANDA_READY_Q,
                 gripper_width_m: 0.08,
             },
+            executed: Vec::new(),
+            clouds: Vec::new(),
         });
         SkillResult::succeeded(&goal.goal_id, 1, 0.0)
     }
@@ -116,6 +118,7 @@ pub fn skill_rtt(args: SkillRttArgs) -> Result<()> {
                 }],
                 limits: SkillLimits::default(),
                 preempt: false,
+                report_clouds: false,
             };
             let t = Instant::now();
             let mut handle = client.send(&goal).await?;

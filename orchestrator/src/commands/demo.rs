@@ -85,6 +85,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
                 ],
                 limits: SkillLimits::default(),
                 preempt: false,
+                report_clouds: false,
             };
             let result = skill.run(&goal, |_| {}).await?;
             let inside =

@@ -11,7 +11,7 @@ use gam_core::keys::KeySpace;
 use gam_core::world_client::WorldClient;
 use gam_orchestrator::episode::EpisodeLine;
 use gam_orchestrator::evaluator::Evaluator;
-use gam_orchestrator::executor::{run_episode, Components, Trace};
+use gam_orchestrator::executor::{run_episode, Components, RecordingPlan, Trace};
 use gam_orchestrator::report;
 use gam_planners::{PlannerEnv, Registry};
 use gam_scenarios::{Scenario, Variant};
@@ -42,6 +42,10 @@ pub struct RunOptions {
     pub connect: Vec<String>,
     #[arg(long, default_value = "gam/panda")]
     pub namespace: String,
+    /// Stream every episode live to a running rerun viewer (0.36.x), e.g.
+    /// `rerun+http://127.0.0.1:9876/proxy`; as well as the file when recording to one.
+    #[arg(long, value_name = "URL")]
+    pub rerun_connect: Option<String>,
 }
 
 #[derive(Debug, clap::Args)]
@@ -66,6 +70,9 @@ pub struct EvalArgs {
     /// report to OUT/ablation.md. --planner and --grounder are then ignored.
     #[arg(long)]
     pub ablation: bool,
+    /// Write a rerun recording of every episode to episodes/<id>/episode.rrd.
+    #[arg(long)]
+    pub record: bool,
 }
 
 /// The planner x grounder pairs of `gam eval --ablation`, in report order.
@@ -86,6 +93,9 @@ pub struct RunArgs {
     pub seed: u64,
     #[arg(long, default_value = "runs/run")]
     pub out: PathBuf,
+    /// Do not write the episode's rerun recording (episodes/<id>/episode.rrd).
+    #[arg(long)]
+    pub no_record: bool,
 }
 
 #[derive(Debug, clap::Args)]
@@ -131,7 +141,16 @@ struct Hosted {
     session: zenoh::Session,
 }
 
-async fn components(opts: &RunOptions) -> Result<(Components, Hosted)> {
+/// Where episodes are recorded: to files under `record_dir` and/or to `--rerun-connect`.
+fn recording_plan(opts: &RunOptions, record_dir: Option<&Path>) -> Option<RecordingPlan> {
+    let plan = RecordingPlan { run_dir: record_dir.map(Path::to_path_buf), connect_url: opts.rerun_connect.clone() };
+    (plan.run_dir.is_some() || plan.connect_url.is_some()).then_some(plan)
+}
+
+async fn components(opts: &RunOptions, record_dir: Option<&Path>) -> Result<(Components, Hosted)> {
+    if let Some(url) = &opts.rerun_connect {
+        gam_memory::recording::check_url(url)?;
+    }
     let keys = KeySpace::new(&opts.namespace)?;
     let (session, world_server, skill_server) = if opts.external {
         let cfg = BusConfig { connect: opts.connect.clone(), ..BusConfig::default() };
@@ -158,6 +177,7 @@ async fn components(opts: &RunOptions) -> Result<(Components, Hosted)> {
             grounder_name: opts.skill.grounder.clone(),
             robot: gam_core::robot::RobotModel::panda()?,
             control_period_s: 0.1,
+            recording: recording_plan(opts, record_dir),
         },
         Hosted { _world: world_server, _skill: skill_server, session },
     ))
@@ -241,7 +261,7 @@ fn eval_one(
         .collect();
     let started = Instant::now();
     let lines = super::runtime()?.block_on(async {
-        let (mut c, hosted) = components(run).await?;
+        let (mut c, hosted) = components(run, args.record.then_some(out)).await?;
         let bar = indicatif::ProgressBar::new(plan.len() as u64);
         bar.set_style(
             indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} episodes, {elapsed} [{msg}]")
@@ -303,13 +323,21 @@ pub fn run(args: RunArgs) -> Result<()> {
     );
     std::fs::create_dir_all(&args.out)?;
     super::runtime()?.block_on(async {
-        let (mut c, hosted) = components(&args.run).await?;
+        let (mut c, hosted) = components(&args.run, (!args.no_record).then_some(args.out.as_path())).await?;
         let mut run = run_episode(&trial, &mut c, &mut Printer).await?;
         let rel = episode_dir(&run.line);
         run.memory.save(&args.out.join(&rel))?;
         run.line.record = Some(rel.clone());
         let done = run.line.steps.iter().filter(|s| s.completed).count();
-        println!("{done}/{} steps completed; episode record in {}", run.line.steps.len(), args.out.join(rel).display());
+        println!(
+            "{done}/{} steps completed; episode record in {}",
+            run.line.steps.len(),
+            args.out.join(&rel).display()
+        );
+        let rrd = args.out.join(&rel).join(gam_memory::recording::RECORDING_FILE);
+        if rrd.exists() {
+            println!("recording: {} (open with `rerun {}`, rerun 0.36)", rrd.display(), rrd.display());
+        }
         std::fs::write(args.out.join("episode.json"), serde_json::to_string_pretty(&run.line)? + "\n")?;
         hosted.session.close().await.map_err(|e| anyhow::anyhow!("{e}"))?;
         anyhow::Ok(())
@@ -369,5 +397,67 @@ pub fn scenario(cmd: ScenarioCmd) -> Result<()> {
             }
         }
     }
+    Ok(())
+}
+
+#[derive(Debug, clap::Args)]
+pub struct BenchRecordArgs {
+    /// ID trials per task (the scenarios' counts when absent: the default suite).
+    #[arg(long)]
+    pub trials_id: Option<u32>,
+    /// OOD trials per task (the scenarios' counts when absent).
+    #[arg(long)]
+    pub trials_ood: Option<u32>,
+    /// Where the two runs go (`plain/`, `recorded/`).
+    #[arg(long, default_value = "runs/bench-record")]
+    pub out: PathBuf,
+}
+
+/// `gam bench record`: the default suite with and without `--record`, the wall time of
+/// each and the overhead of recording (target: at most 20%).
+#[allow(clippy::print_stdout)]
+pub fn bench_record(args: BenchRecordArgs) -> Result<()> {
+    use clap::Parser as _;
+    let scenarios = load_scenarios(&[])?;
+    #[derive(clap::Parser)]
+    struct Defaults {
+        #[command(flatten)]
+        run: RunOptions,
+    }
+    let run = Defaults::try_parse_from(["gam"])?.run;
+    let mut walls = Vec::new();
+    for (label, record) in [("plain", false), ("recorded", true)] {
+        let eval_args = EvalArgs {
+            scenarios: Vec::new(),
+            run: run.clone(),
+            trials_id: args.trials_id,
+            trials_ood: args.trials_ood,
+            seed: 0,
+            out: args.out.join(label),
+            ablation: false,
+            record,
+        };
+        let (_, n, wall_s) = eval_one(&scenarios, &eval_args, &run, &eval_args.out)?;
+        println!("{label}: {n} episodes in {wall_s:.1} s wall");
+        walls.push((n, wall_s));
+    }
+    let mut bytes = 0u64;
+    let mut files = 0usize;
+    let episodes = args.out.join("recorded/episodes");
+    for e in std::fs::read_dir(&episodes).with_context(|| format!("reading {}", episodes.display()))? {
+        let f = e?.path().join(gam_memory::recording::RECORDING_FILE);
+        if let Ok(m) = std::fs::metadata(&f) {
+            bytes += m.len();
+            files += 1;
+        }
+    }
+    let (n, plain_s) = walls[0];
+    let recorded_s = walls[1].1;
+    let overhead = (recorded_s / plain_s.max(1e-9) - 1.0) * 100.0;
+    println!(
+        "record: {n} episodes, {plain_s:.1} s without --record, {recorded_s:.1} s with: overhead {overhead:+.1}% (target <= 20%); {files} recordings, {:.1} MB in all, {:.2} MB per episode",
+        bytes as f64 / 1e6,
+        bytes as f64 / 1e6 / files.max(1) as f64
+    );
     Ok(())
 }

@@ -66,6 +66,7 @@ fn goal(id: &str, operation: &str, targets: Vec<SkillTarget>) -> SkillGoal {
         targets,
         limits: SkillLimits { max_chunks: 60, max_duration_s: 300.0 },
         preempt: false,
+        report_clouds: false,
     }
 }
 
