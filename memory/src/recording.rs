@@ -105,6 +105,14 @@ pub enum RecordingError {
         /// Why it was refused.
         reason: String,
     },
+    /// Nothing answers at the viewer URL.
+    #[error("no rerun viewer is listening at {url} ({reason}); start one with `rerun` (0.36) first")]
+    NoViewer {
+        /// The URL as given.
+        url: String,
+        /// What the connection attempt said.
+        reason: String,
+    },
     /// The rerun stream refused to start.
     #[error("starting the recording: {0}")]
     Stream(String),
@@ -285,6 +293,24 @@ impl Recorder {
 /// Checks that `url` is a rerun viewer's proxy URL (`rerun+http://HOST:PORT/proxy`).
 pub fn check_url(url: &str) -> Result<(), RecordingError> {
     proxy_uri(url).map(drop)
+}
+
+/// Checks `url` as [`check_url`] does, then that something accepts TCP connections at
+/// its host and port within 2 s (the rerun SDK itself would buffer and retry quietly).
+pub fn check_viewer(url: &str) -> Result<(), RecordingError> {
+    use std::net::ToSocketAddrs;
+    let uri = proxy_uri(url)?;
+    let addr = format!("{}:{}", uri.origin.format_host(), uri.origin.port);
+    let no = |reason: String| RecordingError::NoViewer { url: url.to_owned(), reason };
+    let addrs: Vec<_> = addr.to_socket_addrs().map_err(|e| no(format!("{addr}: {e}")))?.collect();
+    let mut last = format!("{addr}: no address");
+    for a in addrs {
+        match std::net::TcpStream::connect_timeout(&a, Duration::from_secs(2)) {
+            Ok(_) => return Ok(()),
+            Err(e) => last = format!("{a}: {e}"),
+        }
+    }
+    Err(no(last))
 }
 
 fn proxy_uri(url: &str) -> Result<rerun::external::re_uri::ProxyUri, RecordingError> {

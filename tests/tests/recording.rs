@@ -138,6 +138,13 @@ fn a_bad_viewer_url_is_refused_before_anything_runs() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("http://localhost:9876") && err.contains("/proxy"), "{err}");
     assert!(!out.join("episodes").exists(), "nothing ran");
+    // A well-formed URL with no viewer behind it: refused at once, not 10 s per episode.
+    let url = format!("rerun+http://127.0.0.1:{}/proxy", gam_tests::free_port());
+    let o = gam(&["run", "sort_into_bowls", "--rerun-connect", &url, "--out", out.to_str().unwrap()]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("no rerun viewer is listening") && err.contains(&url), "{err}");
+    assert!(!out.join("episodes").exists(), "nothing ran");
     let _ = std::fs::remove_dir_all(&out);
 }
 

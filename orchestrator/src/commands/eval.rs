@@ -149,7 +149,7 @@ fn recording_plan(opts: &RunOptions, record_dir: Option<&Path>) -> Option<Record
 
 async fn components(opts: &RunOptions, record_dir: Option<&Path>) -> Result<(Components, Hosted)> {
     if let Some(url) = &opts.rerun_connect {
-        gam_memory::recording::check_url(url)?;
+        gam_memory::recording::check_viewer(url)?;
     }
     let keys = KeySpace::new(&opts.namespace)?;
     let (session, world_server, skill_server) = if opts.external {
