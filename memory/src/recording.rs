@@ -290,13 +290,9 @@ impl Recorder {
     }
 }
 
-/// Checks that `url` is a rerun viewer's proxy URL (`rerun+http://HOST:PORT/proxy`).
-pub fn check_url(url: &str) -> Result<(), RecordingError> {
-    proxy_uri(url).map(drop)
-}
-
-/// Checks `url` as [`check_url`] does, then that something accepts TCP connections at
-/// its host and port within 2 s (the rerun SDK itself would buffer and retry quietly).
+/// Checks that `url` is a rerun viewer's proxy URL (`rerun+http://HOST:PORT/proxy`) and
+/// that something accepts TCP connections at its host and port within 2 s (the rerun
+/// SDK itself would buffer and retry quietly).
 pub fn check_viewer(url: &str) -> Result<(), RecordingError> {
     use std::net::ToSocketAddrs;
     let uri = proxy_uri(url)?;
@@ -332,9 +328,10 @@ struct Writer {
     rec: rerun::RecordingStream,
     robot: RobotModel,
     control_period_s: f64,
-    joint_names: Vec<String>,
-    /// (link, visuals as (shape, T_link_shape)), filled at the first state.
-    links: Vec<String>,
+    /// Entity paths per arm joint, in joint order: (`robot/q/<joint>`, `robot/q_target/<joint>`).
+    joint_paths: Vec<(String, String)>,
+    /// Links with visuals and their entity paths (`world/robot/<link>`), filled at the first state.
+    links: Vec<(String, String)>,
     visuals_logged: bool,
     /// The camera whose frames were seen last, with what was logged for it.
     camera: Option<(String, [f64; 6], [f64; 7])>,
@@ -350,12 +347,16 @@ struct Writer {
 
 impl Writer {
     fn new(rec: rerun::RecordingStream, robot: RobotModel, control_period_s: f64) -> Self {
-        let joint_names = robot.limits().iter().map(|l| l.name.clone()).collect();
+        let joint_paths = robot
+            .limits()
+            .iter()
+            .map(|l| (format!("robot/q/{}", l.name), format!("robot/q_target/{}", l.name)))
+            .collect();
         Self {
             rec,
             robot,
             control_period_s,
-            joint_names,
+            joint_paths,
             links: Vec::new(),
             visuals_logged: false,
             camera: None,
@@ -500,15 +501,16 @@ impl Writer {
             self.log_visuals(state);
         }
         self.at(state.stamp_s);
-        for i in 0..self.links.len() {
-            let link = self.links[i].clone();
+        for (link, path) in std::mem::take(&mut self.links) {
             if let Some(t) = self.robot.link_pose(&state.q_rad, state.gripper_width_m, &link) {
-                self.log(&format!("world/robot/{link}"), &transform(&t));
+                self.log(&path, &transform(&t));
             }
+            self.links.push((link, path));
         }
         for (i, q) in state.q_rad.iter().enumerate() {
-            let name = self.joint_names.get(i).cloned().unwrap_or_else(|| format!("joint{}", i + 1));
-            self.log(&format!("robot/q/{name}"), &rerun::Scalars::single(*q));
+            if let Some((path, _)) = self.joint_paths.get(i).cloned() {
+                self.log(&path, &rerun::Scalars::single(*q));
+            }
         }
         self.log("robot/gripper_m", &rerun::Scalars::single(state.gripper_width_m));
     }
@@ -522,8 +524,8 @@ impl Writer {
             let Some(t_base_link) = self.robot.link_pose(&state.q_rad, state.gripper_width_m, &s.link) else {
                 continue;
             };
-            if !self.links.contains(&s.link) {
-                self.links.push(s.link.clone());
+            if !self.links.iter().any(|(l, _)| l == &s.link) {
+                self.links.push((s.link.clone(), format!("world/robot/{}", s.link)));
             }
             let i = count.entry(s.link.clone()).or_default();
             let path = format!("world/robot/{}/visual_{i}", s.link);
@@ -754,8 +756,9 @@ impl Writer {
             let stamp = f.state.stamp_s - (n - 1 - k) as f64 * self.control_period_s;
             self.at(stamp);
             for (i, q) in t.q_rad.iter().enumerate() {
-                let name = self.joint_names.get(i).cloned().unwrap_or_else(|| format!("joint{}", i + 1));
-                self.log(&format!("robot/q_target/{name}"), &rerun::Scalars::single(*q));
+                if let Some((_, path)) = self.joint_paths.get(i).cloned() {
+                    self.log(&path, &rerun::Scalars::single(*q));
+                }
             }
             self.log("robot/gripper_target_m", &rerun::Scalars::single(t.gripper_width_m));
         }
