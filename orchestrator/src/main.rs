@@ -37,6 +37,11 @@ enum Command {
         #[command(subcommand)]
         what: PlannerCmd,
     },
+    /// MM-DiT head directories.
+    Head {
+        #[command(subcommand)]
+        what: HeadCmd,
+    },
     /// Scenario files: JSON schema, validation.
     Scenario {
         #[command(subcommand)]
@@ -52,6 +57,13 @@ enum Serve {
     Skill(commands::serve::SkillArgs),
     /// A planner (any built-in one) on `<ns>/planner/<name>/{begin,select}`.
     Planner(commands::serve::PlannerArgs),
+}
+
+#[derive(Debug, Subcommand)]
+enum HeadCmd {
+    /// Write a head directory (config.json, model.safetensors, stats.json,
+    /// embeddings.json) with random weights, for `--head mmdit=DIR`.
+    Init(commands::head::InitArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -75,6 +87,9 @@ enum Bench {
     Grounder(commands::bench::GrounderArgs),
     /// The default suite with and without --record: the overhead of recordings.
     Record(commands::eval::BenchRecordArgs),
+    /// The MM-DiT head: ms per chunk for the paper and a reduced config, in candle and
+    /// (when torch is installed) in PyTorch on the same weights and inputs.
+    Head(commands::head::BenchHeadArgs),
 }
 
 /// Logs to stderr and ignores write errors: a closed stderr (a pipe whose reader left)
@@ -112,6 +127,8 @@ fn main() -> Result<()> {
         Command::Bench { what: Bench::Planner(args) } => commands::bench::planner(args),
         Command::Bench { what: Bench::Grounder(args) } => commands::bench::grounder(args),
         Command::Bench { what: Bench::Record(args) } => commands::eval::bench_record(args),
+        Command::Bench { what: Bench::Head(args) } => commands::head::bench(args),
+        Command::Head { what: HeadCmd::Init(args) } => commands::head::init(args),
         Command::Demo(args) => commands::demo::run(args),
         Command::Eval(args) => commands::eval::eval(args),
         Command::Run(args) => commands::eval::run(args),

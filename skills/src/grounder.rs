@@ -97,6 +97,9 @@ pub trait Grounder: Send + Sync {
     fn begin_goal(&self) {}
 }
 
+/// Channels of [`pixel_features`]: mean R, G, B and depth.
+pub const PIXEL_FEATURE_CHANNELS: usize = 4;
+
 /// Side of the square pixel block pooled into one feature cell.
 const FEATURE_BLOCK_PX: usize = 8;
 
@@ -105,7 +108,7 @@ const FEATURE_BLOCK_PX: usize = 8;
 pub fn pixel_features(frame: &Frame) -> FeatureMap {
     let (w, h) = (frame.rgb.width_px as usize, frame.rgb.height_px as usize);
     let (fw, fh) = (w.div_ceil(FEATURE_BLOCK_PX), h.div_ceil(FEATURE_BLOCK_PX));
-    let mut sums = vec![0f32; fw * fh * 4];
+    let mut sums = vec![0f32; fw * fh * PIXEL_FEATURE_CHANNELS];
     let mut counts = vec![0u32; fw * fh];
     let mut dcounts = vec![0u32; fw * fh];
     for y in 0..h {
@@ -132,7 +135,7 @@ pub fn pixel_features(frame: &Frame) -> FeatureMap {
         }
         sums[c * 4 + 3] = if dcounts[c] > 0 { sums[c * 4 + 3] / dcounts[c] as f32 } else { 0.0 };
     }
-    FeatureMap { width: fw, height: fh, channels: 4, data: sums }
+    FeatureMap { width: fw, height: fh, channels: PIXEL_FEATURE_CHANNELS, data: sums }
 }
 
 /// Seeded noise a sim-truth grounder adds, to measure what grounding errors do.

@@ -16,6 +16,7 @@ pub mod action;
 pub mod gam;
 pub mod grounder;
 pub mod head;
+pub mod mmdit;
 pub mod observation;
 pub mod perception;
 pub mod tracker;

@@ -13,8 +13,13 @@ use std::time::Duration;
 use gam_core::bus::{self, BusConfig};
 use gam_core::keys::KeySpace;
 
-/// The `gam` binary of this build, built on first use (`cargo test --workspace` has
-/// usually built it already; this makes `cargo test -p gam-tests` work alone too).
+/// The `gam` binary of this build, built on first use. The build asks for the
+/// workspace's binaries *and tests*, so that cargo resolves the same features as the
+/// `cargo test --workspace` that runs this (dev-dependencies included): every crate that
+/// run compiled is reused and only the binary itself is linked. A plain
+/// `cargo build -p gam-orchestrator --bin gam` resolves features without the
+/// dev-dependencies and recompiles much of the tree. Running `cargo test -p gam-tests`
+/// alone works too; it then builds the other tests as well.
 pub fn gam_bin() -> PathBuf {
     static BIN: OnceLock<PathBuf> = OnceLock::new();
     BIN.get_or_init(|| {
@@ -23,7 +28,7 @@ pub fn gam_bin() -> PathBuf {
         let dir = exe.parent().and_then(|p| p.parent()).map(PathBuf::from).unwrap_or_default();
         let release = dir.file_name().is_some_and(|n| n == "release");
         let mut cmd = Command::new(env!("CARGO"));
-        cmd.args(["build", "-q", "-p", "gam-orchestrator", "--bin", "gam"]);
+        cmd.args(["build", "-q", "--workspace", "--bins", "--tests"]);
         if release {
             cmd.arg("--release");
         }

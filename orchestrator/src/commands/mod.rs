@@ -3,6 +3,7 @@
 pub mod bench;
 pub mod demo;
 pub mod eval;
+pub mod head;
 pub mod planner;
 pub mod serve;
 

@@ -61,7 +61,9 @@ pub struct SkillComponents {
     /// on pixels) or `sim-truth`.
     #[arg(long, default_value = gam_skills::tracker::DEFAULT_TRACKER)]
     pub tracker: String,
-    /// Action head: `expert`.
+    /// Action head: `expert` (scripted, from the grounded observation) or `mmdit=DIR`
+    /// (the MM-DiT network: DIR holds config.json, model.safetensors, stats.json and
+    /// embeddings.json; `gam head init DIR` writes one with random weights).
     #[arg(long, default_value = "expert")]
     pub head: String,
     /// Offset added to every grounded 3D box centre, metres `x,y,z` (sim-truth grounder).
@@ -96,6 +98,39 @@ pub async fn start_gam_skill(
     use gam_skills::head::{ExpertConfig, ExpertHead};
     use std::sync::Arc;
 
+    let mut config = gam_skills::gam::GamConfig { n_exec: c.n_exec, ..Default::default() };
+    config.observation.seed = c.skill_seed;
+    let tracker = gam_skills::gam::TrackerSlot::new(gam_skills::tracker::by_name(&c.tracker)?);
+    // The head before the world: a directory that does not load fails before anything waits.
+    let robot = RobotModel::panda()?;
+    let head: gam_skills::gam::HeadFactory = match c.head.as_str() {
+        "expert" => {
+            let robot = robot.clone();
+            Box::new(move || Box::new(ExpertHead::new(robot.clone(), ExpertConfig::default())))
+        }
+        other => match other.strip_prefix("mmdit=") {
+            Some(dir) => {
+                let files = Arc::new(
+                    gam_skills::mmdit::HeadFiles::load(std::path::Path::new(dir))
+                        .with_context(|| format!("loading the MM-DiT head from {dir}"))?,
+                );
+                files
+                    .model
+                    .config()
+                    .check_observation(&config.observation)
+                    .map_err(|e| anyhow::anyhow!("the MM-DiT head in {dir} does not fit this skill: {e}"))?;
+                tracing::info!(
+                    dir,
+                    depth = files.model.config().depth,
+                    width = files.model.config().width,
+                    "MM-DiT head loaded"
+                );
+                let robot = robot.clone();
+                Box::new(move || Box::new(gam_skills::mmdit::MmditHead::new(files.clone(), robot.clone())))
+            }
+            None => anyhow::bail!("unknown head `{other}` (known: expert, mmdit=DIR)"),
+        },
+    };
     let world = WorldClient::new(session.clone(), keys.clone(), "front");
     world.wait_alive(std::time::Duration::from_secs(30)).await.context("waiting for the world (robot) to be alive")?;
     let grounder: Arc<dyn Grounder> = match c.grounder.as_str() {
@@ -114,17 +149,6 @@ pub async fn start_gam_skill(
             None => anyhow::bail!("unknown grounder `{other}` (known: vision, sim-truth, remote=<key>)"),
         },
     };
-    let tracker = gam_skills::gam::TrackerSlot::new(gam_skills::tracker::by_name(&c.tracker)?);
-    let robot = RobotModel::panda()?;
-    let head: gam_skills::gam::HeadFactory = match c.head.as_str() {
-        "expert" => {
-            let robot = robot.clone();
-            Box::new(move || Box::new(ExpertHead::new(robot.clone(), ExpertConfig::default())))
-        }
-        other => anyhow::bail!("unknown head `{other}` (known: expert)"),
-    };
-    let mut config = gam_skills::gam::GamConfig { n_exec: c.n_exec, ..Default::default() };
-    config.observation.seed = c.skill_seed;
     let service = gam_skills::gam::TrackerService::start(session, keys, world.clone(), tracker.clone())
         .await
         .map_err(|e| anyhow::anyhow!("tracker service: {e}"))?;
