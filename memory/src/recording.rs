@@ -146,6 +146,9 @@ pub struct RecordingStats {
     pub failed_logs: usize,
     /// The first refused log call.
     pub first_error: Option<String>,
+    /// Feedbacks whose frame (by `frame_seq`) was never handed to the recorder: their 2D
+    /// overlays are left out rather than drawn on another frame.
+    pub unregistered_overlays: usize,
 }
 
 enum Msg {
@@ -702,10 +705,33 @@ impl Writer {
     fn on_feedback(&mut self, f: &SkillFeedback) {
         self.stats.feedbacks += 1;
         let cam = self.camera_path();
-        // Overlays on the frame the chunk was computed from.
-        if let Some(t) = self.frame_stamp(f.frame_seq) {
-            self.at(t);
+        // Overlays on the frame the chunk was computed from, and only there: the executor
+        // fetches a frame after each feedback, and when the skill has already moved on
+        // (a loaded machine) that frame is a later one, so this chunk's frame is missing.
+        let registered = self.frames.iter().rev().find(|(s, _)| *s == f.frame_seq).map(|(_, t)| *t);
+        match registered {
+            Some(t) => {
+                self.at(t);
+                self.feedback_overlays(f, &cam);
+            }
+            None => {
+                self.stats.unregistered_overlays += 1;
+                self.at(f.state.stamp_s);
+                self.text(
+                    "log/skill",
+                    &format!(
+                        "chunk {}: its frame {} was not recorded; its 2D overlays are left out",
+                        f.chunk_index, f.frame_seq
+                    ),
+                    rerun::TextLogLevel::WARN,
+                );
+            }
         }
+        self.feedback_3d(f);
+    }
+
+    /// The tracked points and the grounded 2D boxes of a feedback, on its frame.
+    fn feedback_overlays(&mut self, f: &SkillFeedback, cam: &str) {
         let pts: Vec<PixelPoint> = f.prompts.iter().map(|p| p.point).collect();
         let labels: Vec<String> =
             f.prompts.iter().map(|p| if p.visible { p.role.clone() } else { format!("{} (hidden)", p.role) }).collect();
@@ -722,6 +748,10 @@ impl Writer {
         .with_labels(grounded.iter().map(|(g, _)| format!("{}: {} ({:.2})", g.role, g.label, g.score)))
         .with_colors(grounded.iter().map(|(g, _)| role_colour(&g.role, true)));
         self.log(&format!("{cam}/grounded"), &boxes);
+    }
+
+    /// The 3D boxes, clouds, executed targets and the state after a feedback's chunk.
+    fn feedback_3d(&mut self, f: &SkillFeedback) {
         let boxes3: Vec<_> = f.grounded.iter().filter_map(|g| g.box_base.map(|b| (g, b))).collect();
         let b3 = rerun::Boxes3D::from_centers_and_half_sizes(
             boxes3.iter().map(|(_, b)| {
@@ -999,6 +1029,27 @@ mod tests {
         // Three targets at 0.1 s steps ending at the state's 0.3 s.
         let q = &s.entities["robot/q_target/panda_joint1"].sim_times_ns;
         assert_eq!(q.iter().copied().collect::<Vec<_>>(), [100_000_000, 200_000_000, 300_000_000]);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn overlays_whose_frame_was_not_recorded_are_left_out() {
+        let dir = temp("unregistered");
+        let path = dir.join("episode.rrd");
+        let target = RecordingTarget { file: Some(path.clone()), connect_url: None };
+        let mut m = EpisodeMemory::new("ep-2", MemoryConfig::default());
+        m.attach_recorder(Recorder::start("ep-2", &target, RobotModel::panda().unwrap(), 0.1).unwrap());
+        m.add_keyframe("start", None, frame(0, 64, 48), state(0, 0.0));
+        m.observe_frame(frame(1, 64, 48), false);
+        // Frame 101 (0.1 s) was recorded, frame 999 never was.
+        m.record(Entry::SkillFeedback { step: "s1".into(), feedback: feedback(1, 101, 0.3) });
+        m.record(Entry::SkillFeedback { step: "s1".into(), feedback: feedback(2, 999, 0.6) });
+        let stats = m.finish_recording().unwrap().unwrap();
+        assert_eq!((stats.feedbacks, stats.unregistered_overlays), (2, 1), "{stats:?}");
+        let s = inspect(&path).unwrap();
+        let t = &s.entities["world/camera/front/grounded"].sim_times_ns;
+        assert_eq!(t.iter().copied().collect::<Vec<_>>(), [100_000_000], "no overlay drawn on another frame");
+        assert!(s.entities["world/grounded"].sim_times_ns.contains(&600_000_000), "the 3D boxes are still there");
         let _ = std::fs::remove_dir_all(&dir);
     }
 

@@ -47,6 +47,10 @@
 //! - Euler: `x <- x + v / K`, from `x_0 ~ N(0, I)` (seeded: [`MmditConfig::seed`], stream =
 //!   the query index within the goal).
 //!
+//! `h` depends only on the step and the sentence, so every block's `norm1.linear(SiLU(h))`
+//! for all `K` steps is computed once per goal, in one matmul
+//! ([`MmditModel::modulations`]), and reused by every query of the goal.
+//!
 //! The chunk `x_1` is normalized; `a = x_1 * action_std + action_mean` (`stats.json`)
 //! gives 7 absolute joint targets (rad) and the gripper width (m) per step. The head then
 //! makes the chunk executable, as a robot driver would: joint targets are clamped to the

@@ -90,7 +90,12 @@ fn a_run_records_every_entity_up_to_its_last_step() {
         serde_json::from_slice(&std::fs::read(episode.join("episode.json")).unwrap()).unwrap();
     let feedbacks = record["entries"].as_array().unwrap().iter().filter(|e| e["entry"]["type"] == "skill_feedback");
     let n_feedback = feedbacks.clone().count();
-    assert!(rgb_times.len() > n_feedback, "{} images for {n_feedback} chunks", rgb_times.len());
+    // On a loaded machine the skill can move on before the executor fetches the frame
+    // after a chunk, so that chunk's own frame is missing and its 2D overlays are left
+    // out (log/skill says which): most, not all, chunks are registered.
+    let tracked_times = &s.entities["world/camera/front/tracked"].sim_times_ns;
+    assert!(2 * tracked_times.len() > n_feedback, "{} tracked overlays for {n_feedback} chunks", tracked_times.len());
+    assert!(2 * rgb_times.len() > n_feedback, "{} images for {n_feedback} chunks", rgb_times.len());
     // The executed targets are in the record; the clouds are only in the recording.
     for f in feedbacks {
         assert!(!f["entry"]["feedback"]["executed"].as_array().unwrap().is_empty());

@@ -237,16 +237,23 @@ fn bench_in(args: &BenchHeadArgs, root: &Path) -> Result<()> {
         let inputs = bench_inputs(&config, 11);
         let noise = model.noise(0);
         let chunk = model.sample(&inputs, noise.clone())?;
+        let mut first_ms = Vec::new();
         let mut chunk_ms = Vec::new();
         let mut cond_ms = Vec::new();
         for _ in 0..runs {
+            // A goal's first query also computes its operation's modulations.
             let t = Instant::now();
-            model.sample(&inputs, noise.clone())?;
+            let mods = model.modulations(&inputs.sentence)?;
+            model.sample_with(&inputs, noise.clone(), &mods)?;
+            first_ms.push(t.elapsed().as_secs_f64() * 1e3);
+            let t = Instant::now();
+            model.sample_with(&inputs, noise.clone(), &mods)?;
             chunk_ms.push(t.elapsed().as_secs_f64() * 1e3);
             let t = Instant::now();
             model.condition(&inputs)?;
             cond_ms.push(t.elapsed().as_secs_f64() * 1e3);
         }
+        let first = median(first_ms);
         let ms = median(chunk_ms);
         let cond = median(cond_ms);
         let flops = config.flops();
@@ -262,7 +269,7 @@ fn bench_in(args: &BenchHeadArgs, root: &Path) -> Result<()> {
             weights::parameter_count(&config) as f64 / 1e6
         );
         println!(
-            "  candle: {ms:.1} ms per chunk (median of {runs}; condition {cond:.1} ms, {:.1} ms per Euler step); {:.2} GFLOP per chunk -> {gflops:.1} GFLOP/s = {:.0}% of peak",
+            "  candle: {ms:.1} ms per chunk (median of {runs}; condition {cond:.1} ms, {:.1} ms per Euler step; a goal's first chunk {first:.1} ms with its modulations); {:.2} GFLOP per chunk -> {gflops:.1} GFLOP/s = {:.0}% of peak",
             (ms - cond) / config.euler_steps as f64,
             flops.per_chunk / 1e9,
             100.0 * gflops / peak.max(1e-9)

@@ -100,14 +100,18 @@ impl StreamNames {
 /// One stream's parameters in a block.
 #[derive(Debug, Clone)]
 pub struct StreamParams {
-    norm1: Linear,
+    /// `None` when the owner computes the modulations itself (the head fuses every
+    /// block's `norm1.linear` into one matmul).
+    norm1: Option<Linear>,
     qkv: Linear,
     out: Option<Linear>,
     ff: Option<(Linear, Linear)>,
 }
 
 impl StreamParams {
-    pub fn load(t: &HashMap<String, Tensor>, n: &StreamNames) -> Result<Self, MmditError> {
+    /// Loads the stream's parameters; without `with_norm1` its `norm1.linear` is left to
+    /// the caller (see [`JointBlock::forward_modulated`]).
+    pub fn load(t: &HashMap<String, Tensor>, n: &StreamNames, with_norm1: bool) -> Result<Self, MmditError> {
         let w = |p: &str| get(t, &format!("{p}.weight"));
         let b = |p: &str| get(t, &format!("{p}.bias"));
         let qkv = Linear::fused(&[(w(&n.q)?, b(&n.q)?), (w(&n.k)?, b(&n.k)?), (w(&n.v)?, b(&n.v)?)])?;
@@ -116,7 +120,8 @@ impl StreamParams {
             Some((f1, f2)) => Some((Linear::load(t, f1)?, Linear::load(t, f2)?)),
             None => None,
         };
-        Ok(Self { norm1: Linear::load(t, &n.norm1)?, qkv, out, ff })
+        let norm1 = if with_norm1 { Some(Linear::load(t, &n.norm1)?) } else { None };
+        Ok(Self { norm1, qkv, out, ff })
     }
 
     fn pre_only(&self) -> bool {
@@ -178,20 +183,41 @@ impl JointBlock {
         Ok(Self { streams, heads, ln: PlainLayerNorm::new(width, ln_eps)? })
     }
 
+    /// Every stream's `norm1.linear(SiLU(temb))`, `[B, 6d]` (or `[B, 2d]` when pre-only).
+    pub fn modulations(&self, temb: &Tensor) -> Result<Vec<Tensor>, MmditError> {
+        let act = candle_nn::ops::silu(temb)?;
+        self.streams
+            .iter()
+            .map(|p| match &p.norm1 {
+                Some(l) => l.forward(&act),
+                None => Err(MmditError::Candle("the block was loaded without its norm1 layers".into())),
+            })
+            .collect()
+    }
+
     /// Runs the block: `xs[s]` is `[B, N_s, d]`, `temb` is `[B, d_t]`. A pre-only
     /// stream's output is `None`.
     pub fn forward(&self, xs: &[Tensor], temb: &Tensor) -> Result<Vec<Option<Tensor>>, MmditError> {
-        if xs.len() != self.streams.len() {
+        self.forward_modulated(xs, &self.modulations(temb)?)
+    }
+
+    /// Runs the block with the modulations computed elsewhere: `mods[s]` is stream `s`'s
+    /// `norm1.linear(SiLU(h))`.
+    pub fn forward_modulated(&self, xs: &[Tensor], mods_in: &[Tensor]) -> Result<Vec<Option<Tensor>>, MmditError> {
+        if xs.len() != self.streams.len() || mods_in.len() != self.streams.len() {
             return Err(MmditError::Input {
                 what: "streams",
-                message: format!("{} given, the block has {}", xs.len(), self.streams.len()),
+                message: format!(
+                    "{} streams and {} modulations given, the block has {}",
+                    xs.len(),
+                    mods_in.len(),
+                    self.streams.len()
+                ),
             });
         }
-        let act = candle_nn::ops::silu(temb)?;
         let mut mods = Vec::with_capacity(xs.len());
         let (mut qs, mut ks, mut vs, mut lens) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
-        for (x, p) in xs.iter().zip(&self.streams) {
-            let emb = p.norm1.forward(&act)?;
+        for ((x, p), emb) in xs.iter().zip(&self.streams).zip(mods_in) {
             let normed = self.ln.forward(x)?;
             let (n, chunks) = if p.pre_only() {
                 let c = emb.chunk(2, D::Minus1)?;

@@ -253,14 +253,17 @@ impl MmditConfig {
         let attention = 2.0 * n * n * d;
         let block = |last: bool| {
             let cond = if last { l * 3.0 * d * d } else { l * full_token };
-            let modulation = if last { 3.0 * 2.0 + 6.0 } else { 3.0 * 6.0 + 6.0 } * d * dt;
-            cond + h * full_token + attention + modulation
+            cond + h * full_token + attention
         };
         let blocks: f64 = (0..self.depth).map(|b| block(b + 1 == self.depth)).sum();
-        let time = self.time_freq_dim as f64 * dt + dt * dt;
         let head_out = h * (d * self.final_hidden as f64 + self.final_hidden as f64 * self.action_dim as f64);
         let action_in = h * self.action_dim as f64 * d;
-        let per_step = 2.0 * (blocks + time + head_out + action_in);
+        let per_step = 2.0 * (blocks + head_out + action_in);
+        // adaLN of every block and stream, and the time embedding, at each of the K steps.
+        let modulation: f64 =
+            (0..self.depth).map(|b| if b + 1 == self.depth { 3.0 * 2.0 + 6.0 } else { 4.0 * 6.0 } * d * dt).sum();
+        let time = self.time_freq_dim as f64 * dt + dt * dt;
+        let modulations = 2.0 * (self.euler_steps as f64 * (modulation + time) + self.sentence_dim as f64 * dt);
         let p = self.points_per_object as f64 * self.max_objects as f64;
         let mut point = 0.0;
         let mut prev = 3.0;
@@ -273,9 +276,8 @@ impl MmditConfig {
             + self.max_objects as f64 * self.descriptor_dim() as f64 * self.tokens_per_object as f64 * d
             + self.state_dim() as f64 * d;
         let fusion = l * full_token + 2.0 * l * l * d;
-        let language = self.sentence_dim as f64 * dt;
-        let condition = 2.0 * (point + adapters + fusion + language);
-        HeadFlops { per_step, condition, per_chunk: condition + self.euler_steps as f64 * per_step }
+        let condition = 2.0 * (point + adapters + fusion);
+        HeadFlops { per_step, condition, modulations, per_chunk: condition + self.euler_steps as f64 * per_step }
     }
 }
 
@@ -286,7 +288,10 @@ pub struct HeadFlops {
     pub per_step: f64,
     /// The condition sequence (adapters, point encoder, fusion), once per chunk.
     pub condition: f64,
-    /// One chunk: the condition and `K` velocity evaluations.
+    /// The adaLN modulations of all `K` steps (and the language projection): once per
+    /// goal, since they depend on the operation and the step only.
+    pub modulations: f64,
+    /// One chunk: the condition and `K` velocity evaluations (modulations not counted).
     pub per_chunk: f64,
 }
 

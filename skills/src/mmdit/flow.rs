@@ -5,18 +5,19 @@
 //! `A^tau = tau A + (1 - tau) eps` whose velocity is `A - eps`; inference integrates the
 //! learned field `v(x, tau)` with `K` steps of `1 / K`: `x_{k+1} = x_k + v(x_k, k / K) / K`.
 
-/// Integrates `velocity(x, tau)` from `x0` with `steps` Euler steps; returns `x` at
-/// `tau = 1`. `velocity` returns the velocity for every value of `x`.
+/// Integrates `velocity(x, k, tau)` (step `k`, `tau = k / steps`) from `x0` with `steps`
+/// Euler steps; returns `x` at `tau = 1`. `velocity` returns the velocity for every
+/// value of `x`.
 pub fn euler<E>(
     x0: Vec<f32>,
     steps: usize,
-    mut velocity: impl FnMut(&[f32], f64) -> Result<Vec<f32>, E>,
+    mut velocity: impl FnMut(&[f32], usize, f64) -> Result<Vec<f32>, E>,
 ) -> Result<Vec<f32>, E> {
     let mut x = x0;
     let dt = 1.0 / steps.max(1) as f64;
     for k in 0..steps.max(1) {
         let tau = k as f64 * dt;
-        let v = velocity(&x, tau)?;
+        let v = velocity(&x, k, tau)?;
         for (xi, vi) in x.iter_mut().zip(&v) {
             *xi += (dt as f32) * vi;
         }
@@ -37,7 +38,7 @@ mod tests {
         let a = [1.0f32, 0.5, -0.25];
         let v: Vec<f32> = a.iter().zip(&x0).map(|(a, x)| a - x).collect();
         for k in [1, 3, 10] {
-            let x1 = euler(x0.clone(), k, |_, _| Ok::<_, Infallible>(v.clone())).unwrap();
+            let x1 = euler(x0.clone(), k, |_, _, _| Ok::<_, Infallible>(v.clone())).unwrap();
             for (got, want) in x1.iter().zip(&a) {
                 assert!((got - want).abs() < 1e-6, "K={k}: {x1:?}");
             }
@@ -54,7 +55,7 @@ mod tests {
         let x0 = vec![-2.0f32, 0.7];
         let a = [0.5f32, 1.5];
         let mut seen = Vec::new();
-        let x1 = euler(x0.clone(), 8, |x, tau| {
+        let x1 = euler(x0.clone(), 8, |x, _, tau| {
             for (i, xi) in x.iter().enumerate() {
                 let closed = tau as f32 * a[i] + (1.0 - tau as f32) * x0[i];
                 seen.push((xi - closed).abs());
@@ -78,7 +79,7 @@ mod tests {
         let exact = x0 * lambda.exp();
         let mut errors = Vec::new();
         for k in [4usize, 8, 16, 32] {
-            let x1 = euler(vec![x0 as f32], k, |x, _| Ok::<_, Infallible>(vec![lambda as f32 * x[0]])).unwrap()[0];
+            let x1 = euler(vec![x0 as f32], k, |x, _, _| Ok::<_, Infallible>(vec![lambda as f32 * x[0]])).unwrap()[0];
             let euler_closed = x0 * (1.0 + lambda / k as f64).powi(k as i32);
             assert!((f64::from(x1) - euler_closed).abs() < 1e-5, "K={k}: {x1} vs {euler_closed}");
             errors.push((exact - f64::from(x1)).abs());

@@ -230,11 +230,13 @@ pub struct MmditHead {
     files: Arc<HeadFiles>,
     robot: RobotModel,
     query: u64,
+    /// The adaLN modulations of the goal's operation (the same at every query).
+    modulations: Option<super::model::Modulations>,
 }
 
 impl MmditHead {
     pub fn new(files: Arc<HeadFiles>, robot: RobotModel) -> Self {
-        Self { files, robot, query: 0 }
+        Self { files, robot, query: 0, modulations: None }
     }
 
     /// The network's inputs for an observation and an operation text.
@@ -285,7 +287,18 @@ impl ActionHead for MmditHead {
             Err(message) => return HeadOutput::Failed { cause: FailureCause::Internal, message },
         };
         let model = &self.files.model;
-        let x = match model.sample(&inputs, model.noise(self.query)) {
+        if self.modulations.as_ref().is_none_or(|m| m.sentence() != inputs.sentence.as_slice()) {
+            match model.modulations(&inputs.sentence) {
+                Ok(m) => self.modulations = Some(m),
+                Err(e) => {
+                    return HeadOutput::Failed { cause: FailureCause::Internal, message: format!("mmdit head: {e}") }
+                }
+            }
+        }
+        let Some(mods) = &self.modulations else {
+            return HeadOutput::Failed { cause: FailureCause::Internal, message: "mmdit head: no modulations".into() };
+        };
+        let x = match model.sample_with(&inputs, model.noise(self.query), mods) {
             Ok(x) => x,
             Err(e) => return HeadOutput::Failed { cause: FailureCause::Internal, message: format!("mmdit head: {e}") },
         };

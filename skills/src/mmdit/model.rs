@@ -74,12 +74,29 @@ impl Fusion {
     }
 }
 
-/// The condition sequence of one query, split into its streams, and the language
-/// projection: everything that does not change across Euler steps.
+/// The condition sequence of one query, split into its streams: what does not change
+/// across Euler steps.
 #[derive(Debug, Clone)]
 pub struct Condition {
     streams: [Tensor; 3],
-    lang: Tensor,
+}
+
+/// Every block's adaLN modulations at every Euler step for one sentence embedding:
+/// `norm1.linear(SiLU(h_k))` with `h_k = TimeEmbed(k / K) + lang_proj(e_s)`. They depend
+/// on the sentence and the step only, so a goal (one operation) computes them once; all
+/// `K x depth x 4` of them come from one matmul that reads the modulation weights once.
+#[derive(Debug, Clone)]
+pub struct Modulations {
+    sentence: Vec<f32>,
+    /// `[step][block][stream]`, each `[1, 6d]` or `[1, 2d]`.
+    per_step: Vec<Vec<Vec<Tensor>>>,
+}
+
+impl Modulations {
+    /// The sentence embedding they were computed for.
+    pub fn sentence(&self) -> &[f32] {
+        &self.sentence
+    }
 }
 
 /// The loaded network.
@@ -101,6 +118,10 @@ pub struct MmditModel {
     time2: Linear,
     lang_proj: Linear,
     blocks: Vec<JointBlock>,
+    /// Every block's and stream's `norm1.linear`, fused in block then stream order.
+    modulation: Linear,
+    /// `[block][stream]`: (offset, width) of its modulations in `modulation`'s output.
+    modulation_layout: Vec<Vec<(usize, usize)>>,
     final_norm: Tensor,
     final1: Linear,
     final2: Linear,
@@ -130,13 +151,25 @@ impl MmditModel {
             heads: c.heads,
         };
         let mut blocks = Vec::with_capacity(c.depth);
+        let mut norm1 = Vec::new();
+        let mut modulation_layout = Vec::with_capacity(c.depth);
+        let mut offset = 0;
         for bi in 0..c.depth {
-            let streams = STREAMS
-                .iter()
-                .map(|s| StreamParams::load(t, &StreamNames::gam(bi, s, is_pre_only(c, bi, s))))
-                .collect::<Result<Vec<_>, _>>()?;
+            let mut streams = Vec::with_capacity(STREAMS.len());
+            let mut layout = Vec::with_capacity(STREAMS.len());
+            for s in STREAMS {
+                let names = StreamNames::gam(bi, s, is_pre_only(c, bi, s));
+                let (w, b) = (get(t, &format!("{}.weight", names.norm1))?, get(t, &format!("{}.bias", names.norm1))?);
+                let width = b.dims1()?;
+                layout.push((offset, width));
+                offset += width;
+                norm1.push((w, b));
+                streams.push(StreamParams::load(t, &names, false)?);
+            }
+            modulation_layout.push(layout);
             blocks.push(JointBlock::new(streams, c.width, c.heads, c.ln_eps)?);
         }
+        let modulation = Linear::fused(&norm1)?;
         let half = c.time_freq_dim / 2;
         let freqs: Vec<f32> = (0..half).map(|j| (-(10000f64.ln()) * j as f64 / half as f64).exp() as f32).collect();
         Ok(Self {
@@ -155,6 +188,8 @@ impl MmditModel {
             time2: Linear::load(t, "time_embed.linear_2")?,
             lang_proj: Linear::load(t, "lang_proj")?,
             blocks,
+            modulation,
+            modulation_layout,
             final_norm: get(t, "final.norm.weight")?.clone(),
             final1: Linear::load(t, "final.mlp.fc1")?,
             final2: Linear::load(t, "final.mlp.fc2")?,
@@ -228,7 +263,7 @@ impl MmditModel {
         Ok(())
     }
 
-    /// The fused condition sequence and the language projection of one query.
+    /// The fused condition sequence of one query.
     pub fn condition(&self, inputs: &HeadInputs) -> Result<Condition, MmditError> {
         self.check_inputs(inputs)?;
         let c = &self.config;
@@ -264,32 +299,69 @@ impl MmditModel {
         let fused = self.fusion.forward(&tokens)?;
         let (g2, md) = (c.image_tokens(), c.detection_tokens());
         let streams = [fused.narrow(1, 0, g2)?, fused.narrow(1, g2, md)?, fused.narrow(1, g2 + md, 1)?];
-        let sentence = Tensor::from_vec(inputs.sentence.clone(), (1, c.sentence_dim), &dev)?;
-        Ok(Condition {
-            streams: streams.map(|s| s.contiguous()).try_map_ok()?,
-            lang: self.lang_proj.forward(&sentence)?,
-        })
+        Ok(Condition { streams: streams.map(|s| s.contiguous()).try_map_ok()? })
     }
 
-    /// `TimeEmbed(tau)`, `[1, cond_dim]`.
-    fn time_embed(&self, tau: f64) -> Result<Tensor, MmditError> {
-        let args = (&self.time_freqs * (tau * self.config.time_scale))?;
-        let sinusoid = Tensor::cat(&[args.cos()?, args.sin()?], 0)?.unsqueeze(0)?;
+    /// The modulations of every block at every Euler step for a sentence embedding.
+    pub fn modulations(&self, sentence: &[f32]) -> Result<Modulations, MmditError> {
+        let c = &self.config;
+        if sentence.len() != c.sentence_dim {
+            return Err(MmditError::Input {
+                what: "sentence",
+                message: format!("{} values, the head takes {} (sentence_dim)", sentence.len(), c.sentence_dim),
+            });
+        }
+        let lang = self.lang_proj.forward(&Tensor::from_vec(sentence.to_vec(), (1, c.sentence_dim), &Device::Cpu)?)?;
+        let steps = c.euler_steps;
+        let taus: Vec<f64> = (0..steps).map(|k| k as f64 * (1.0 / steps as f64)).collect();
+        let h = self.time_embed(&taus)?.broadcast_add(&lang)?;
+        let all = self.modulation.forward(&candle_nn::ops::silu(&h)?)?;
+        let mut per_step = Vec::with_capacity(steps);
+        for k in 0..steps {
+            let row = all.narrow(0, k, 1)?;
+            let blocks = self
+                .modulation_layout
+                .iter()
+                .map(|streams| {
+                    streams
+                        .iter()
+                        .map(|(o, w)| row.narrow(1, *o, *w)?.contiguous())
+                        .collect::<candle_core::Result<Vec<_>>>()
+                })
+                .collect::<candle_core::Result<Vec<_>>>()?;
+            per_step.push(blocks);
+        }
+        Ok(Modulations { sentence: sentence.to_vec(), per_step })
+    }
+
+    /// `TimeEmbed(tau)` for each `tau`, `[taus, cond_dim]`.
+    fn time_embed(&self, taus: &[f64]) -> Result<Tensor, MmditError> {
+        let rows = taus
+            .iter()
+            .map(|tau| {
+                let args = (&self.time_freqs * (tau * self.config.time_scale))?;
+                Tensor::cat(&[args.cos()?, args.sin()?], 0)
+            })
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        let sinusoid = Tensor::stack(&rows, 0)?;
         let h = candle_nn::ops::silu(&self.time1.forward(&sinusoid)?)?;
         self.time2.forward(&h)
     }
 
-    /// The velocity `v(x, tau | C, e_s)` for a normalized chunk `x` (`H * A` values,
-    /// step-major).
-    pub fn velocity(&self, cond: &Condition, x: &[f32], tau: f64) -> Result<Vec<f32>, MmditError> {
+    /// The velocity `v(x, tau_k | C, e_s)` at Euler step `k` for a normalized chunk `x`
+    /// (`H * A` values, step-major).
+    pub fn velocity(&self, cond: &Condition, mods: &Modulations, k: usize, x: &[f32]) -> Result<Vec<f32>, MmditError> {
         let c = &self.config;
+        let step_mods = mods.per_step.get(k).ok_or_else(|| MmditError::Input {
+            what: "euler step",
+            message: format!("step {k} of {} steps", mods.per_step.len()),
+        })?;
         let xt = Tensor::from_vec(x.to_vec(), (1, c.horizon, c.action_dim), &Device::Cpu)?;
         let mut action = self.action_in.forward(&xt)?.broadcast_add(&self.action_pos)?;
-        let h = (self.time_embed(tau)? + &cond.lang)?;
         let mut streams: Vec<Tensor> = cond.streams.to_vec();
         streams.push(action.clone());
-        for block in &self.blocks {
-            let out = block.forward(&streams, &h)?;
+        for (block, m) in self.blocks.iter().zip(step_mods) {
+            let out = block.forward_modulated(&streams, m)?;
             let mut next = Vec::with_capacity(out.len());
             for o in out.into_iter().flatten() {
                 next.push(o);
@@ -306,7 +378,24 @@ impl MmditModel {
 
     /// The normalized chunk `x_1` from the noise `x_0` (`H * A` values) in `K` Euler steps.
     pub fn sample(&self, inputs: &HeadInputs, noise: Vec<f32>) -> Result<Vec<f32>, MmditError> {
+        let mods = self.modulations(&inputs.sentence)?;
+        self.sample_with(inputs, noise, &mods)
+    }
+
+    /// [`Self::sample`] with modulations computed before for the same sentence.
+    pub fn sample_with(
+        &self,
+        inputs: &HeadInputs,
+        noise: Vec<f32>,
+        mods: &Modulations,
+    ) -> Result<Vec<f32>, MmditError> {
         let c = &self.config;
+        if mods.sentence != inputs.sentence || mods.per_step.len() != c.euler_steps {
+            return Err(MmditError::Input {
+                what: "modulations",
+                message: "they were computed for another sentence embedding".into(),
+            });
+        }
         if noise.len() != c.horizon * c.action_dim {
             return Err(MmditError::Input {
                 what: "noise",
@@ -318,7 +407,7 @@ impl MmditModel {
             });
         }
         let cond = self.condition(inputs)?;
-        flow::euler(noise, c.euler_steps, |x, tau| self.velocity(&cond, x, tau))
+        flow::euler(noise, c.euler_steps, |x, k, _| self.velocity(&cond, mods, k, x))
     }
 
     /// `H * A` standard normal values, deterministic in the config's seed and `stream`.

@@ -48,7 +48,7 @@ fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
 
 fn run_fixture(name: &str, context_pre_only: bool) -> (f32, Option<f32>) {
     let t = fixture(name);
-    let streams = diffusers_streams(context_pre_only).map(|n| StreamParams::load(&t, &n).unwrap());
+    let streams = diffusers_streams(context_pre_only).map(|n| StreamParams::load(&t, &n, true).unwrap());
     let block = JointBlock::new(streams.to_vec(), 32, 4, 1e-6).unwrap();
     let x = t["inputs.hidden_states"].clone();
     let c = t["inputs.encoder_hidden_states"].clone();
@@ -66,6 +66,7 @@ fn run_fixture(name: &str, context_pre_only: bool) -> (f32, Option<f32>) {
 fn the_joint_block_matches_diffusers_sd3_block() {
     let (hidden, context) = run_fixture("joint_block.safetensors", false);
     let context = context.unwrap();
+    eprintln!("max abs error against diffusers: hidden {hidden:.2e}, context {context:.2e}");
     assert!(hidden <= 1e-4 && context <= 1e-4, "max abs error: hidden {hidden}, context {context}");
 }
 
@@ -73,6 +74,7 @@ fn the_joint_block_matches_diffusers_sd3_block() {
 fn the_last_joint_block_matches_diffusers_with_a_pre_only_context() {
     let (hidden, context) = run_fixture("joint_block_last.safetensors", true);
     assert!(context.is_none(), "a pre-only stream has no output");
+    eprintln!("max abs error against diffusers (last block): hidden {hidden:.2e}");
     assert!(hidden <= 1e-4, "max abs error: hidden {hidden}");
 }
 
@@ -85,7 +87,7 @@ fn the_fixture_tells_a_wrong_chunk_order() {
     let order = [0, 2, 1, 3, 4, 5];
     t.insert("block.norm1.linear.weight".into(), Tensor::cat(&order.map(|i| &w[i]), 0).unwrap());
     t.insert("block.norm1.linear.bias".into(), Tensor::cat(&order.map(|i| &b[i]), 0).unwrap());
-    let streams = diffusers_streams(false).map(|n| StreamParams::load(&t, &n).unwrap());
+    let streams = diffusers_streams(false).map(|n| StreamParams::load(&t, &n, true).unwrap());
     let block = JointBlock::new(streams.to_vec(), 32, 4, 1e-6).unwrap();
     let out = block
         .forward(&[t["inputs.hidden_states"].clone(), t["inputs.encoder_hidden_states"].clone()], &t["inputs.temb"])
@@ -257,6 +259,21 @@ fn the_head_gives_executable_chunks_that_depend_on_what_it_sees() {
     let d = model.sample(&missing, model.noise(0)).unwrap();
     assert_eq!(a, b);
     assert!(a.iter().zip(&d).any(|(x, y)| (x - y).abs() > 1e-4), "an absent object changes the chunk");
+    // The head's cached modulations give the chunk a fresh computation gives.
+    let mods = model.modulations(&seen.sentence).unwrap();
+    assert_eq!(model.sample_with(&seen, model.noise(0), &mods).unwrap(), a);
+    let mut other = seen.clone();
+    other.sentence[0] = 1.0;
+    assert!(model.sample_with(&other, model.noise(0), &mods).is_err(), "modulations of another sentence");
+    let HeadOutput::Chunk { targets: again, .. } = head.act(&observation(&c, [true, true]), &ctx) else { panic!() };
+    let (want, _) = executable_chunk(
+        &model.sample(&head.inputs(&observation(&c, [true, true]), ctx.operation).unwrap(), model.noise(1)).unwrap(),
+        &files.stats,
+        &robot,
+        &PANDA_READY_Q,
+        0.1,
+    );
+    assert_eq!(again, want, "the second query (cached modulations, noise stream 1)");
 
     let bad = Observation { feature_channels: 3, image_tokens: vec![0.0; 16 * 3], ..observation(&c, [true, true]) };
     let HeadOutput::Failed { message, .. } = head.act(&bad, &ctx) else { panic!("accepted 3 channels") };
