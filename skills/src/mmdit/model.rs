@@ -298,8 +298,12 @@ impl MmditModel {
         let tokens = (tokens + &self.cond_pos)?.unsqueeze(0)?;
         let fused = self.fusion.forward(&tokens)?;
         let (g2, md) = (c.image_tokens(), c.detection_tokens());
-        let streams = [fused.narrow(1, 0, g2)?, fused.narrow(1, g2, md)?, fused.narrow(1, g2 + md, 1)?];
-        Ok(Condition { streams: streams.map(|s| s.contiguous()).try_map_ok()? })
+        let streams = [
+            fused.narrow(1, 0, g2)?.contiguous()?,
+            fused.narrow(1, g2, md)?.contiguous()?,
+            fused.narrow(1, g2 + md, 1)?.contiguous()?,
+        ];
+        Ok(Condition { streams })
     }
 
     /// The modulations of every block at every Euler step for a sentence embedding.
@@ -418,17 +422,5 @@ impl MmditModel {
         rng.set_stream(stream);
         let n = self.config.horizon * self.config.action_dim;
         (0..n).map(|_| rand_distr::StandardNormal.sample(&mut rng)).collect()
-    }
-}
-
-/// `[Result<T>; 3]` -> `Result<[T; 3]>`.
-trait TryMapOk<T> {
-    fn try_map_ok(self) -> Result<[T; 3], MmditError>;
-}
-
-impl TryMapOk<Tensor> for [candle_core::Result<Tensor>; 3] {
-    fn try_map_ok(self) -> Result<[Tensor; 3], MmditError> {
-        let [a, b, c] = self;
-        Ok([a?, b?, c?])
     }
 }
