@@ -78,6 +78,7 @@ pub mod block;
 pub mod config;
 pub mod flow;
 pub mod head;
+pub mod kernels;
 pub mod model;
 pub mod weights;
 

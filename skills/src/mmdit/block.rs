@@ -16,21 +16,34 @@
 
 use std::collections::HashMap;
 
-use candle_core::{Device, Tensor, D};
+use candle_core::Tensor;
+use rayon::prelude::*;
+
+use super::kernels::{self, ModChunks};
 
 use super::MmditError;
 
-/// A Linear layer; the weight is kept transposed (`[in, out]`, contiguous) for matmul.
+/// A Linear layer. The weight is kept transposed (`[in, out]`, contiguous) for `gemm`,
+/// or re-laid in column tiles ([`kernels::tile_weight`]) for a stream of few tokens.
 #[derive(Debug, Clone)]
 pub struct Linear {
-    w_t: Tensor,
+    w: Tensor,
     b: Tensor,
+    tiled: bool,
 }
 
 impl Linear {
     /// From PyTorch's `[out, in]` weight and `[out]` bias.
     pub fn new(weight: &Tensor, bias: &Tensor) -> Result<Self, MmditError> {
-        Ok(Self { w_t: weight.t()?.contiguous()?, b: bias.clone() })
+        Ok(Self { w: weight.t()?.contiguous()?, b: bias.clone(), tiled: false })
+    }
+
+    /// The same layer with its weight laid out for inputs of few rows.
+    pub fn for_few_tokens(self) -> Result<Self, MmditError> {
+        if self.tiled {
+            return Ok(self);
+        }
+        Ok(Self { w: kernels::tile_weight(&self.w)?, b: self.b, tiled: true })
     }
 
     /// Several Linear layers with the same input fused into one (outputs concatenated).
@@ -45,22 +58,21 @@ impl Linear {
         Self::new(get(t, &format!("{prefix}.weight"))?, get(t, &format!("{prefix}.bias"))?)
     }
 
-    /// Output width.
-    pub fn out_dim(&self) -> usize {
-        self.b.dims1().unwrap_or(0)
-    }
-
     /// `x W^T + b` over the last dimension of `x`.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor, MmditError> {
-        let dims = x.dims().to_vec();
-        let inner = dims.last().copied().unwrap_or(0);
-        let rows = x.elem_count() / inner.max(1);
-        let y = x.reshape((rows, inner))?.matmul(&self.w_t)?.broadcast_add(&self.b)?;
-        let mut out_dims = dims;
-        if let Some(last) = out_dims.last_mut() {
-            *last = self.out_dim();
-        }
-        Ok(y.reshape(out_dims)?)
+        self.apply(x, false)
+    }
+
+    /// `GELU(x W^T + b)` (tanh approximation), fused.
+    pub fn forward_gelu(&self, x: &Tensor) -> Result<Tensor, MmditError> {
+        self.apply(x, true)
+    }
+
+    fn apply(&self, x: &Tensor, gelu: bool) -> Result<Tensor, MmditError> {
+        Ok(match self.tiled {
+            true => kernels::linear_tiled(x, &self.w, &self.b, gelu)?,
+            false => kernels::linear(x, &self.w, &self.b, gelu)?,
+        })
     }
 }
 
@@ -110,14 +122,21 @@ pub struct StreamParams {
 
 impl StreamParams {
     /// Loads the stream's parameters; without `with_norm1` its `norm1.linear` is left to
-    /// the caller (see [`JointBlock::forward_modulated`]).
-    pub fn load(t: &HashMap<String, Tensor>, n: &StreamNames, with_norm1: bool) -> Result<Self, MmditError> {
+    /// the caller (see [`JointBlock::forward_modulated`]). With `few_tokens` the
+    /// projections are laid out for a stream of few tokens ([`Linear::for_few_tokens`]).
+    pub fn load(
+        t: &HashMap<String, Tensor>,
+        n: &StreamNames,
+        with_norm1: bool,
+        few_tokens: bool,
+    ) -> Result<Self, MmditError> {
         let w = |p: &str| get(t, &format!("{p}.weight"));
         let b = |p: &str| get(t, &format!("{p}.bias"));
-        let qkv = Linear::fused(&[(w(&n.q)?, b(&n.q)?), (w(&n.k)?, b(&n.k)?), (w(&n.v)?, b(&n.v)?)])?;
-        let out = n.out.as_deref().map(|p| Linear::load(t, p)).transpose()?;
+        let lay = |l: Linear| if few_tokens { l.for_few_tokens() } else { Ok(l) };
+        let qkv = lay(Linear::fused(&[(w(&n.q)?, b(&n.q)?), (w(&n.k)?, b(&n.k)?), (w(&n.v)?, b(&n.v)?)])?)?;
+        let out = n.out.as_deref().map(|p| lay(Linear::load(t, p)?)).transpose()?;
         let ff = match &n.ff {
-            Some((f1, f2)) => Some((Linear::load(t, f1)?, Linear::load(t, f2)?)),
+            Some((f1, f2)) => Some((lay(Linear::load(t, f1)?)?, lay(Linear::load(t, f2)?)?)),
             None => None,
         };
         let norm1 = if with_norm1 { Some(Linear::load(t, &n.norm1)?) } else { None };
@@ -129,58 +148,17 @@ impl StreamParams {
     }
 }
 
-/// `LN(x)` without affine parameters, over the last dimension.
-#[derive(Debug, Clone)]
-pub struct PlainLayerNorm {
-    ones: Tensor,
-    zeros: Tensor,
-    eps: f32,
-}
-
-impl PlainLayerNorm {
-    pub fn new(width: usize, eps: f64) -> Result<Self, MmditError> {
-        Ok(Self {
-            ones: Tensor::ones(width, candle_core::DType::F32, &Device::Cpu)?,
-            zeros: Tensor::zeros(width, candle_core::DType::F32, &Device::Cpu)?,
-            eps: eps as f32,
-        })
-    }
-
-    pub fn forward(&self, x: &Tensor) -> Result<Tensor, MmditError> {
-        Ok(candle_nn::ops::layer_norm(&x.contiguous()?, &self.ones, &self.zeros, self.eps)?)
-    }
-}
-
-/// `x (1 + scale) + shift` with per-batch `scale`, `shift` of shape `[B, d]`.
-fn modulate(x: &Tensor, shift: &Tensor, scale: &Tensor) -> Result<Tensor, MmditError> {
-    Ok(x.broadcast_mul(&(scale.unsqueeze(1)? + 1.0)?)?.broadcast_add(&shift.unsqueeze(1)?)?)
-}
-
-/// Multi-head attention of `q, k, v` (`[B, N, d]`): `softmax(q k^T / sqrt(d / heads)) v`.
-pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, heads: usize) -> Result<Tensor, MmditError> {
-    let (b, n, d) = q.dims3()?;
-    let hd = d / heads;
-    let split =
-        |t: &Tensor| -> Result<Tensor, MmditError> { Ok(t.reshape((b, n, heads, hd))?.transpose(1, 2)?.contiguous()?) };
-    let q = (split(q)? * (1.0 / (hd as f64).sqrt()))?;
-    let k = split(k)?;
-    let v = split(v)?;
-    let scores = q.matmul(&k.t()?)?;
-    let p = candle_nn::ops::softmax_last_dim(&scores)?;
-    Ok(p.matmul(&v)?.transpose(1, 2)?.contiguous()?.reshape((b, n, d))?)
-}
-
 /// One joint-attention block over `streams.len()` streams.
 #[derive(Debug, Clone)]
 pub struct JointBlock {
     streams: Vec<StreamParams>,
     heads: usize,
-    ln: PlainLayerNorm,
+    ln_eps: f32,
 }
 
 impl JointBlock {
-    pub fn new(streams: Vec<StreamParams>, width: usize, heads: usize, ln_eps: f64) -> Result<Self, MmditError> {
-        Ok(Self { streams, heads, ln: PlainLayerNorm::new(width, ln_eps)? })
+    pub fn new(streams: Vec<StreamParams>, heads: usize, ln_eps: f64) -> Self {
+        Self { streams, heads, ln_eps: ln_eps as f32 }
     }
 
     /// Every stream's `norm1.linear(SiLU(temb))`, `[B, 6d]` (or `[B, 2d]` when pre-only).
@@ -215,43 +193,42 @@ impl JointBlock {
                 ),
             });
         }
-        let mut mods = Vec::with_capacity(xs.len());
-        let (mut qs, mut ks, mut vs, mut lens) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
-        for ((x, p), emb) in xs.iter().zip(&self.streams).zip(mods_in) {
-            let normed = self.ln.forward(x)?;
-            let (n, chunks) = if p.pre_only() {
-                let c = emb.chunk(2, D::Minus1)?;
-                (modulate(&normed, &c[1], &c[0])?, c)
-            } else {
-                let c = emb.chunk(6, D::Minus1)?;
-                (modulate(&normed, &c[0], &c[1])?, c)
-            };
-            let qkv = p.qkv.forward(&n)?;
-            let d = qkv.dim(D::Minus1)? / 3;
-            qs.push(qkv.narrow(D::Minus1, 0, d)?);
-            ks.push(qkv.narrow(D::Minus1, d, d)?);
-            vs.push(qkv.narrow(D::Minus1, 2 * d, d)?);
-            lens.push(x.dim(1)?);
-            mods.push(chunks);
-        }
-        let q = Tensor::cat(&qs, 1)?;
-        let k = Tensor::cat(&ks, 1)?;
-        let v = Tensor::cat(&vs, 1)?;
-        let attn = attention(&q, &k, &v, self.heads)?;
-        let mut out = Vec::with_capacity(xs.len());
+        // The streams run side by side (rayon): the image stream's products are bound by
+        // compute, the few-token streams' by memory, so the two overlap.
+        let jobs: Vec<_> = xs.iter().zip(&self.streams).zip(mods_in).collect();
+        // Each stream's q|k|v rows, joined along the tokens: attention is joint.
+        let qkvs = jobs
+            .par_iter()
+            .map(|((x, p), emb)| {
+                let at = if p.pre_only() {
+                    ModChunks { chunks: 2, shift: 1, scale: 0 }
+                } else {
+                    ModChunks { chunks: 6, shift: 0, scale: 1 }
+                };
+                p.qkv.forward(&kernels::ln_modulate(x, emb, at, self.ln_eps)?)
+            })
+            .collect::<Result<Vec<_>, MmditError>>()?;
+        let attn = kernels::joint_attention(&Tensor::cat(&qkvs, 1)?, self.heads)?;
+        let mut starts = Vec::with_capacity(xs.len());
         let mut start = 0;
-        for (((x, p), m), len) in xs.iter().zip(&self.streams).zip(&mods).zip(&lens) {
-            let a = attn.narrow(1, start, *len)?;
-            start += len;
-            let (Some(to_out), Some((fc1, fc2))) = (&p.out, &p.ff) else {
-                out.push(None);
-                continue;
-            };
-            let x = (x + to_out.forward(&a)?.broadcast_mul(&m[2].unsqueeze(1)?)?)?;
-            let n2 = modulate(&self.ln.forward(&x)?, &m[3], &m[4])?;
-            let f = fc2.forward(&fc1.forward(&n2)?.gelu()?)?;
-            out.push(Some((x + f.broadcast_mul(&m[5].unsqueeze(1)?)?)?));
+        for x in xs {
+            starts.push(start);
+            start += x.dim(1)?;
         }
+        let out = jobs
+            .par_iter()
+            .zip(&starts)
+            .map(|(((x, p), emb), start)| {
+                let (Some(to_out), Some((fc1, fc2))) = (&p.out, &p.ff) else {
+                    return Ok(None);
+                };
+                let a = attn.narrow(1, *start, x.dim(1)?)?;
+                let x = kernels::gated_residual(x, &to_out.forward(&a)?, emb, 6, 2)?;
+                let n2 = kernels::ln_modulate(&x, emb, ModChunks { chunks: 6, shift: 3, scale: 4 }, self.ln_eps)?;
+                let f = fc2.forward(&fc1.forward_gelu(&n2)?)?;
+                Ok(Some(kernels::gated_residual(&x, &f, emb, 6, 5)?))
+            })
+            .collect::<Result<Vec<_>, MmditError>>()?;
         Ok(out)
     }
 }

@@ -3,12 +3,18 @@
 
 use std::collections::HashMap;
 
-use candle_core::{Device, Tensor, D};
+use candle_core::{Device, Tensor};
 
-use super::block::{attention, get, JointBlock, Linear, StreamNames, StreamParams};
+use super::block::{get, JointBlock, Linear, StreamNames, StreamParams};
+use super::kernels;
 use super::weights::{is_pre_only, STREAMS};
 use super::{flow, MmditConfig, MmditError};
 use crate::observation::DescriptorLayout;
+
+/// A stream of fewer tokens than this (in the paper's config: detection 16, state 1,
+/// action 16; the image stream has 256) runs its projections through the few-token
+/// kernel ([`kernels::linear_tiled`]) instead of `gemm`.
+const FEW_TOKENS: usize = 64;
 
 /// What one query feeds the network: the observation's tokens and the sentence embedding.
 #[derive(Debug, Clone, PartialEq)]
@@ -60,16 +66,9 @@ struct Fusion {
 impl Fusion {
     fn forward(&self, x: &Tensor) -> Result<Tensor, MmditError> {
         let n = self.norm1.forward(x)?;
-        let qkv = self.qkv.forward(&n)?;
-        let d = qkv.dim(D::Minus1)? / 3;
-        let a = attention(
-            &qkv.narrow(D::Minus1, 0, d)?.contiguous()?,
-            &qkv.narrow(D::Minus1, d, d)?.contiguous()?,
-            &qkv.narrow(D::Minus1, 2 * d, d)?.contiguous()?,
-            self.heads,
-        )?;
+        let a = kernels::joint_attention(&self.qkv.forward(&n)?, self.heads)?;
         let x = (x + self.out.forward(&a)?)?;
-        let f = self.fc2.forward(&self.fc1.forward(&self.norm2.forward(&x)?)?.gelu()?)?;
+        let f = self.fc2.forward(&self.fc1.forward_gelu(&self.norm2.forward(&x)?)?)?;
         Ok((x + f)?)
     }
 }
@@ -154,20 +153,21 @@ impl MmditModel {
         let mut norm1 = Vec::new();
         let mut modulation_layout = Vec::with_capacity(c.depth);
         let mut offset = 0;
+        let stream_tokens = [c.image_tokens(), c.detection_tokens(), 1, c.horizon];
         for bi in 0..c.depth {
             let mut streams = Vec::with_capacity(STREAMS.len());
             let mut layout = Vec::with_capacity(STREAMS.len());
-            for s in STREAMS {
+            for (s, tokens) in STREAMS.into_iter().zip(stream_tokens) {
                 let names = StreamNames::gam(bi, s, is_pre_only(c, bi, s));
                 let (w, b) = (get(t, &format!("{}.weight", names.norm1))?, get(t, &format!("{}.bias", names.norm1))?);
                 let width = b.dims1()?;
                 layout.push((offset, width));
                 offset += width;
                 norm1.push((w, b));
-                streams.push(StreamParams::load(t, &names, false)?);
+                streams.push(StreamParams::load(t, &names, false, tokens < FEW_TOKENS)?);
             }
             modulation_layout.push(layout);
-            blocks.push(JointBlock::new(streams, c.width, c.heads, c.ln_eps)?);
+            blocks.push(JointBlock::new(streams, c.heads, c.ln_eps));
         }
         let modulation = Linear::fused(&norm1)?;
         let half = c.time_freq_dim / 2;
@@ -376,7 +376,7 @@ impl MmditModel {
             streams = next;
         }
         let normed = candle_nn::ops::rms_norm(&action.contiguous()?, &self.final_norm, c.rms_eps as f32)?;
-        let v = self.final2.forward(&self.final1.forward(&normed)?.gelu()?)?;
+        let v = self.final2.forward(&self.final1.forward_gelu(&normed)?)?;
         Ok(v.flatten_all()?.to_vec1()?)
     }
 

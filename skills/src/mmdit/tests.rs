@@ -48,8 +48,13 @@ fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
 
 fn run_fixture(name: &str, context_pre_only: bool) -> (f32, Option<f32>) {
     let t = fixture(name);
-    let streams = diffusers_streams(context_pre_only).map(|n| StreamParams::load(&t, &n, true).unwrap());
-    let block = JointBlock::new(streams.to_vec(), 32, 4, 1e-6).unwrap();
+    // The image-like stream through `gemm`, the context through the few-token kernel.
+    let streams = diffusers_streams(context_pre_only)
+        .into_iter()
+        .zip([false, true])
+        .map(|(n, few)| StreamParams::load(&t, &n, true, few).unwrap())
+        .collect::<Vec<_>>();
+    let block = JointBlock::new(streams.to_vec(), 4, 1e-6);
     let x = t["inputs.hidden_states"].clone();
     let c = t["inputs.encoder_hidden_states"].clone();
     let out = block.forward(&[x, c], &t["inputs.temb"]).unwrap();
@@ -87,8 +92,8 @@ fn the_fixture_tells_a_wrong_chunk_order() {
     let order = [0, 2, 1, 3, 4, 5];
     t.insert("block.norm1.linear.weight".into(), Tensor::cat(&order.map(|i| &w[i]), 0).unwrap());
     t.insert("block.norm1.linear.bias".into(), Tensor::cat(&order.map(|i| &b[i]), 0).unwrap());
-    let streams = diffusers_streams(false).map(|n| StreamParams::load(&t, &n, true).unwrap());
-    let block = JointBlock::new(streams.to_vec(), 32, 4, 1e-6).unwrap();
+    let streams = diffusers_streams(false).map(|n| StreamParams::load(&t, &n, true, false).unwrap());
+    let block = JointBlock::new(streams.to_vec(), 4, 1e-6);
     let out = block
         .forward(&[t["inputs.hidden_states"].clone(), t["inputs.encoder_hidden_states"].clone()], &t["inputs.temb"])
         .unwrap();
