@@ -23,6 +23,16 @@ use super::kernels::{self, ModChunks};
 
 use super::MmditError;
 
+/// The chunks of a full stream's modulation row, in SD3's order: `shift_a, scale_a,
+/// gate_a, shift_f, scale_f, gate_f`.
+const FULL_CHUNKS: usize = 6;
+const ATTN_NORM: ModChunks = ModChunks { chunks: FULL_CHUNKS, shift: 0, scale: 1 };
+const ATTN_GATE: usize = 2;
+const FF_NORM: ModChunks = ModChunks { chunks: FULL_CHUNKS, shift: 3, scale: 4 };
+const FF_GATE: usize = 5;
+/// A pre-only stream's row: `scale, shift`.
+const PRE_ONLY_NORM: ModChunks = ModChunks { chunks: 2, shift: 1, scale: 0 };
+
 /// A Linear layer. The weight is kept transposed (`[in, out]`, contiguous) for `gemm`,
 /// or re-laid in column tiles ([`kernels::tile_weight`]) for a stream of few tokens.
 #[derive(Debug, Clone)]
@@ -200,11 +210,7 @@ impl JointBlock {
         let qkvs = jobs
             .par_iter()
             .map(|((x, p), emb)| {
-                let at = if p.pre_only() {
-                    ModChunks { chunks: 2, shift: 1, scale: 0 }
-                } else {
-                    ModChunks { chunks: 6, shift: 0, scale: 1 }
-                };
+                let at = if p.pre_only() { PRE_ONLY_NORM } else { ATTN_NORM };
                 p.qkv.forward(&kernels::ln_modulate(x, emb, at, self.ln_eps)?)
             })
             .collect::<Result<Vec<_>, MmditError>>()?;
@@ -223,10 +229,10 @@ impl JointBlock {
                     return Ok(None);
                 };
                 let a = attn.narrow(1, *start, x.dim(1)?)?;
-                let x = kernels::gated_residual(x, &to_out.forward(&a)?, emb, 6, 2)?;
-                let n2 = kernels::ln_modulate(&x, emb, ModChunks { chunks: 6, shift: 3, scale: 4 }, self.ln_eps)?;
+                let x = kernels::gated_residual(x, &to_out.forward(&a)?, emb, FULL_CHUNKS, ATTN_GATE)?;
+                let n2 = kernels::ln_modulate(&x, emb, FF_NORM, self.ln_eps)?;
                 let f = fc2.forward(&fc1.forward_gelu(&n2)?)?;
-                Ok(Some(kernels::gated_residual(&x, &f, emb, 6, 5)?))
+                Ok(Some(kernels::gated_residual(&x, &f, emb, FULL_CHUNKS, FF_GATE)?))
             })
             .collect::<Result<Vec<_>, MmditError>>()?;
         Ok(out)

@@ -287,17 +287,16 @@ impl ActionHead for MmditHead {
             Err(message) => return HeadOutput::Failed { cause: FailureCause::Internal, message },
         };
         let model = &self.files.model;
-        if self.modulations.as_ref().is_none_or(|m| m.sentence() != inputs.sentence.as_slice()) {
-            match model.modulations(&inputs.sentence) {
-                Ok(m) => self.modulations = Some(m),
+        let mods = match self.modulations.take() {
+            Some(m) if m.sentence() == inputs.sentence.as_slice() => m,
+            _ => match model.modulations(&inputs.sentence) {
+                Ok(m) => m,
                 Err(e) => {
                     return HeadOutput::Failed { cause: FailureCause::Internal, message: format!("mmdit head: {e}") }
                 }
-            }
-        }
-        let Some(mods) = &self.modulations else {
-            return HeadOutput::Failed { cause: FailureCause::Internal, message: "mmdit head: no modulations".into() };
+            },
         };
+        let mods = self.modulations.insert(mods);
         let x = match model.sample_with(&inputs, model.noise(self.query), mods) {
             Ok(x) => x,
             Err(e) => return HeadOutput::Failed { cause: FailureCause::Internal, message: format!("mmdit head: {e}") },

@@ -366,14 +366,11 @@ impl MmditModel {
         streams.push(action.clone());
         for (block, m) in self.blocks.iter().zip(step_mods) {
             let out = block.forward_modulated(&streams, m)?;
-            let mut next = Vec::with_capacity(out.len());
-            for o in out.into_iter().flatten() {
-                next.push(o);
-            }
-            if let Some(a) = next.last() {
+            // Pre-only streams (the last block's condition) give no output.
+            streams = out.into_iter().flatten().collect();
+            if let Some(a) = streams.last() {
                 action = a.clone();
             }
-            streams = next;
         }
         let normed = candle_nn::ops::rms_norm(&action.contiguous()?, &self.final_norm, c.rms_eps as f32)?;
         let v = self.final2.forward(&self.final1.forward_gelu(&normed)?)?;
