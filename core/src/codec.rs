@@ -12,7 +12,8 @@
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
-use crate::wire::PROTOCOL_VERSION;
+/// The protocol version every message carries as `"v"`.
+pub const PROTOCOL_VERSION: u32 = 1;
 
 /// Magic bytes of a framed message with bulk arrays.
 pub const BULK_MAGIC: &[u8; 4] = b"GAMB";

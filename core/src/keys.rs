@@ -59,6 +59,9 @@ impl KeySpace {
     pub fn robot_state(&self) -> String {
         format!("{}/robot/state", self.ns)
     }
+    pub fn robot_info(&self) -> String {
+        format!("{}/robot/info", self.ns)
+    }
     pub fn robot_execute(&self) -> String {
         format!("{}/robot/execute", self.ns)
     }

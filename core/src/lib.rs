@@ -2,22 +2,22 @@
 //!
 //! It owns the shared types and nothing that runs on its own: geometry (pixel points,
 //! 2D boxes, oriented 3D boxes, poses), images (RGB8, metric depth, instance ids), the
-//! pinhole camera model, colour (the named palette, CIELAB, white balance), the robot model (URDF through `urdf-rs` and `k`), the wire
-//! messages with their protocol version, the codec that carries them, the key
-//! expressions of a namespace, and helpers that open zenoh sessions and query peers.
+//! pinhole camera model, colour (the named palette, CIELAB, white balance), the robot model (URDF through `urdf-rs` and `k`), the layout of GAM's observation, the wire
+//! messages with their protocol version, the codec that carries them, and the key
+//! expressions of a namespace. It links no transport: zenoh sessions, clients and
+//! servers live in `gam-bus`.
 
-pub mod bus;
 pub mod camera;
 pub mod codec;
 pub mod color;
 pub mod geometry;
 pub mod image;
 pub mod keys;
+pub mod layout;
 pub mod planner_wire;
 pub mod robot;
 pub mod skill_wire;
 pub mod wire;
-pub mod world_client;
 
 pub use camera::{CameraModel, Intrinsics};
 pub use geometry::{Box2, OrientedBox3, PixelPoint, Pose};

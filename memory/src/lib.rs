@@ -7,8 +7,8 @@
 //! events, step outcomes, notes). It talks to no one: the orchestrator feeds it, the
 //! planners read context frames from it, and at episode end it is written under the run
 //! directory ([`EpisodeMemory::save`]) and can be read back ([`EpisodeMemory::load`]).
-//! With a [`recording::Recorder`] attached, everything it sees also goes to the
-//! episode's rerun recording (`.rrd`), written by a thread of the recorder's own.
+//! With a [`MemorySink`] attached (the rerun recorder of `gam-rerun`, for one),
+//! everything it sees also goes to that sink.
 //!
 //! # Keyframe budget
 //!
@@ -56,7 +56,8 @@
 #![warn(missing_docs)]
 
 mod persist;
-pub mod recording;
+
+use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
 
@@ -328,6 +329,32 @@ impl MemoryConfig {
     }
 }
 
+/// Where an episode's memory also sends what it sees, as it sees it (a recording, a
+/// live viewer). Calls must not block for long: a sink that is slow or gone drops data
+/// rather than stall the episode, and says so in [`MemorySink::close`].
+pub trait MemorySink: Send + Sync + std::fmt::Debug {
+    /// An entry, stamped with the memory's clock (a skill feedback still carries its
+    /// object clouds here; the memory itself drops them).
+    fn entry(&self, stamp_s: f64, entry: &Entry);
+    /// A keyframe as it is added.
+    fn keyframe(&self, label: &str, frame: &Frame, state: &RobotState);
+    /// A frame that is not a keyframe (a planner's frame, a frame after a skill chunk).
+    fn frame(&self, frame: Frame, with_depth: bool);
+    /// A robot state.
+    fn state(&self, state: &RobotState);
+    /// Flushes and stops; an error when the sink died before.
+    fn close(&self) -> Result<SinkReport, String>;
+}
+
+/// What a closed [`MemorySink`] reports.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct SinkReport {
+    /// Writes the sink could not carry out (the first is in `first_error`).
+    pub failed_writes: usize,
+    /// The first failed write.
+    pub first_error: Option<String>,
+}
+
 /// The memory of one episode: keyframes under a budget and an ordered log of entries.
 #[derive(Debug, Clone)]
 pub struct EpisodeMemory {
@@ -339,8 +366,8 @@ pub struct EpisodeMemory {
     entries: Vec<RecordedEntry>,
     next_seq: u64,
     stamp_s: f64,
-    /// Where everything seen is also recorded (a rerun `.rrd`), when attached.
-    recorder: Option<recording::Recorder>,
+    /// Where everything seen also goes (a rerun recording, say), when attached.
+    recorder: Option<Arc<dyn MemorySink>>,
 }
 
 impl EpisodeMemory {
@@ -358,13 +385,13 @@ impl EpisodeMemory {
         }
     }
 
-    /// Records everything the memory sees from now on with `recorder` as well (see
-    /// [`recording`]): entries, keyframes, robot states and [`Self::observe_frame`] frames.
-    pub fn attach_recorder(&mut self, recorder: recording::Recorder) {
-        self.recorder = Some(recorder);
+    /// Sends everything the memory sees from now on to `sink` as well: entries,
+    /// keyframes, robot states and [`Self::observe_frame`] frames.
+    pub fn attach_sink(&mut self, sink: Arc<dyn MemorySink>) {
+        self.recorder = Some(sink);
     }
 
-    /// Whether a recorder is attached.
+    /// Whether a sink is attached.
     pub fn is_recording(&self) -> bool {
         self.recorder.is_some()
     }
@@ -378,10 +405,10 @@ impl EpisodeMemory {
         }
     }
 
-    /// Detaches the recorder and finishes its recording (flushes the file, stops the
-    /// writer). `None` when no recorder was attached.
-    pub fn finish_recording(&mut self) -> Option<Result<recording::RecordingStats, recording::RecordingError>> {
-        self.recorder.take().map(|r| r.finish())
+    /// Detaches the sink and closes it (a recording flushes its file and stops its
+    /// writer). `None` when no sink was attached.
+    pub fn finish_recording(&mut self) -> Option<Result<SinkReport, String>> {
+        self.recorder.take().map(|r| r.close())
     }
 
     /// The episode's id.
@@ -519,9 +546,10 @@ impl EpisodeMemory {
     }
 }
 
-#[cfg(test)]
-#[allow(clippy::unwrap_used, clippy::expect_used)]
-pub(crate) mod test_support {
+/// Deterministic frames and robot states for tests of this crate and of sinks.
+#[cfg(any(test, feature = "test-support"))]
+#[allow(clippy::unwrap_used, clippy::expect_used, missing_docs)]
+pub mod test_support {
     use gam_core::wire::{FrameHeader, PROTOCOL_VERSION};
     use gam_core::{DepthImage, Intrinsics, Pose, Rgb8Image};
 

@@ -10,6 +10,11 @@ pub const EPISODE_LINE_VERSION: u32 = 1;
 /// In-distribution or out-of-distribution trial (the scenarios' type).
 pub use gam_scenarios::Variant;
 
+/// The id of trial `trial` of `task` in `variant`: `<task>_<variant>_<trial:03>`.
+pub fn episode_id(task: &str, variant: Variant, trial: u32) -> String {
+    format!("{task}_{}_{trial:03}", variant.as_str())
+}
+
 /// Why a step was not completed.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]

@@ -13,9 +13,9 @@
 
 use std::io::{BufRead, Write};
 
+use gam_bus::world::WorldClient;
 use gam_core::planner_wire::{QueryForm, SelectAnswer, TargetQuery};
 use gam_core::wire::{instance_ids, Frame, ObjectTruth, Predicate, SimEvent};
-use gam_core::world_client::WorldClient;
 use gam_scenarios::{Step, Success, Trial};
 
 use crate::episode::StepCause;

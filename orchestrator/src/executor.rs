@@ -1,4 +1,5 @@
-//! The task-graph executor: one episode of a trial, as data flows in DESIGN.md §3.
+//! The task-graph executor: one episode of a trial (ARCHITECTURE.md, "Data flow of one
+//! episode").
 //!
 //! Reset, start keyframe, scripted events, then for each step whose dependencies are met:
 //! observe, ask the planner (with the context frames the step asks memory for),
@@ -6,20 +7,20 @@
 //! goal and follow its feedback, score the step with the evaluator, record a keyframe.
 //! It talks to the world, the skill and the tracker only over zenoh.
 
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use gam_core::bus;
+use gam_bus as bus;
+use gam_bus::skill::{GoalEvent, SkillClient, SkillError};
+use gam_bus::world::WorldClient;
 use gam_core::planner_wire::{ObjectDescription, SelectAnswer};
 use gam_core::skill_wire::{
     FailureCause, FrameRef, LabelledPoint, Outcome, SkillGoal, SkillLimits, SkillTarget, TrackerAck, TrackerReinit,
 };
 use gam_core::wire::PROTOCOL_VERSION;
-use gam_core::world_client::WorldClient;
-use gam_memory::recording::{Recorder, RecordingError, RecordingTarget};
-use gam_memory::{Entry, EpisodeMemory};
+use gam_memory::{Entry, EpisodeMemory, MemorySink};
 use gam_planners::{ContextFrame, Planner, SelectRequest};
 use gam_scenarios::{Context, EventTime, OnFailure, Step, Trial};
-use gam_skills::action::{GoalEvent, SkillClient, SkillError};
 
 use crate::episode::{EpisodeLine, StepCause, StepLine, EPISODE_LINE_VERSION};
 use crate::evaluator::Evaluator;
@@ -38,32 +39,13 @@ pub struct Components {
     pub robot: gam_core::robot::RobotModel,
     /// The world's control period.
     pub control_period_s: f64,
-    /// Where each episode is recorded (rerun `.rrd`, viewer); not recorded when `None`.
-    pub recording: Option<RecordingPlan>,
+    /// Starts each episode's recording (a rerun `.rrd`, a viewer); not recorded when `None`.
+    pub recording: Option<SinkStarter>,
 }
 
-/// Where episodes are recorded.
-#[derive(Debug, Clone, Default, PartialEq)]
-pub struct RecordingPlan {
-    /// The run directory: each episode goes to `<run_dir>/episodes/<episode id>/episode.rrd`;
-    /// no file when `None`.
-    pub run_dir: Option<std::path::PathBuf>,
-    /// A rerun viewer to stream to (`rerun+http://HOST:PORT/proxy`).
-    pub connect_url: Option<String>,
-}
-
-impl RecordingPlan {
-    /// The recording target of episode `episode_id`.
-    pub fn target(&self, episode_id: &str) -> RecordingTarget {
-        RecordingTarget {
-            file: self
-                .run_dir
-                .as_ref()
-                .map(|d| d.join("episodes").join(episode_id).join(gam_memory::recording::RECORDING_FILE)),
-            connect_url: self.connect_url.clone(),
-        }
-    }
-}
+/// Starts the memory sink of one episode (its recording), given the episode id;
+/// `Ok(None)` records nothing, an error ends the episode before it starts.
+pub type SinkStarter = Box<dyn Fn(&str) -> Result<Option<Arc<dyn MemorySink>>, String> + Send + Sync>;
 
 impl std::fmt::Debug for Components {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -79,7 +61,7 @@ pub enum EpisodeError {
     #[error("evaluator: {0}")]
     Evaluator(String),
     #[error("{0}")]
-    Recording(#[from] RecordingError),
+    Recording(String),
 }
 
 /// What one episode produced.
@@ -129,23 +111,21 @@ async fn apply_events(
 
 /// Runs one episode of `trial`.
 pub async fn run_episode(trial: &Trial, c: &mut Components, trace: &mut dyn Trace) -> Result<EpisodeRun, EpisodeError> {
-    let episode_id = format!("{}_{}_{:03}", trial.task, trial.variant.as_str(), trial.trial);
+    let episode_id = crate::episode::episode_id(&trial.task, trial.variant, trial.trial);
     let mut memory = EpisodeMemory::new(&episode_id, gam_memory::MemoryConfig::default());
-    if let Some(plan) = &c.recording {
-        let target = plan.target(&episode_id);
-        if !target.is_empty() {
-            memory.attach_recorder(Recorder::start(&episode_id, &target, c.robot.clone(), c.control_period_s)?);
+    if let Some(start) = &c.recording {
+        if let Some(sink) = start(&episode_id).map_err(EpisodeError::Recording)? {
+            memory.attach_sink(sink);
         }
     }
     let result = run_episode_in(trial, c, trace, &episode_id, &mut memory).await;
     // The recording is finished whatever happened, so that what was logged is kept.
     if let Some(done) = memory.finish_recording() {
         match done {
-            Ok(stats) => {
-                if let Some(e) = &stats.first_error {
-                    memory.note(format!("recording: {} log calls failed, the first: {e}", stats.failed_logs));
+            Ok(report) => {
+                if let Some(e) = &report.first_error {
+                    memory.note(format!("recording: {} log calls failed, the first: {e}", report.failed_writes));
                 }
-                tracing::debug!(?stats, "recording finished");
             }
             Err(e) => {
                 trace.line(&format!("recording: {e}"));

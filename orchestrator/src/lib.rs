@@ -1,13 +1,13 @@
-//! gam-orchestrator: the task-graph executor, the evaluation runner, reports, and the
-//! `gam` command line that runs them and serves components.
+//! gam-orchestrator: the task-graph executor, evaluators, the evaluation loop, run
+//! directories and reports, as a library (the `gam` binary is `gam-cli`).
 //!
-//! The orchestrator talks to the world, the skill and the trackers only over zenoh; it
-//! links `gam-sim` solely to host the embedded world server in its own process.
+//! It talks to the world, the skill and the trackers only over zenoh (`gam-bus`); it
+//! links neither the simulator nor the skill, nor any recording back end: a recording
+//! is a `gam_memory::MemorySink` handed in through [`executor::Components`].
 
-pub mod bus_args;
-pub mod chart;
 pub mod episode;
 pub mod evaluator;
 pub mod executor;
-pub mod html;
 pub mod report;
+pub mod run_dir;
+pub mod suite;

@@ -28,9 +28,9 @@ pub mod vision;
 use std::collections::BTreeMap;
 
 use async_trait::async_trait;
+use gam_bus::world::WorldClient;
 use gam_core::planner_wire::{ObjectDescription, QueryForm, SelectAnswer, Selection, TargetQuery};
 use gam_core::wire::{Frame, ObjectKind, ObjectTruth};
-use gam_core::world_client::WorldClient;
 use gam_core::PixelPoint;
 
 /// A frame the planner gets from episode memory.

@@ -17,13 +17,13 @@
 use std::time::Duration;
 
 use async_trait::async_trait;
-use gam_core::bus;
+use gam_bus as bus;
+use gam_bus::world::WorldClient;
 use gam_core::codec;
 use gam_core::planner_wire::{
     self, ContextFrameHeader, PlannerBeginRequest, PlannerInfo, PlannerSelectReply, PlannerSelectRequest, BEGIN, SELECT,
 };
 use gam_core::wire::{ErrorCode, ErrorReply, Frame, PROTOCOL_VERSION};
-use gam_core::world_client::WorldClient;
 
 use crate::{ContextFrame, EpisodeInfo, Planner, PlannerEnv, PlannerError, SelectAnswer, SelectRequest};
 

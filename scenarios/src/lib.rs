@@ -520,11 +520,6 @@ impl Scenario {
         }
         h
     }
-
-    /// Draws one trial.
-    pub fn trial(&self, variant: Variant, trial: u32, seed: u64) -> Result<Trial, ScenarioError> {
-        variants::draw(self, variant, trial, seed)
-    }
 }
 
 #[cfg(test)]

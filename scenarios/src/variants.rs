@@ -145,7 +145,14 @@ fn other_instance(rng: &mut ChaCha8Rng, o: &ObjectDecl) -> (ObjectKind, [f64; 3]
     }
 }
 
-pub(crate) fn draw(s: &Scenario, variant: Variant, trial: u32, seed: u64) -> Result<Trial, ScenarioError> {
+impl Scenario {
+    /// Draws one trial.
+    pub fn trial(&self, variant: Variant, trial: u32, seed: u64) -> Result<Trial, ScenarioError> {
+        draw(self, variant, trial, seed)
+    }
+}
+
+fn draw(s: &Scenario, variant: Variant, trial: u32, seed: u64) -> Result<Trial, ScenarioError> {
     let f = &s.file;
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let ood = (variant == Variant::Ood).then_some(&f.variants.ood);

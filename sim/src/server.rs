@@ -1,5 +1,5 @@
 //! The world server: serves a [`World`] on zenoh exactly like a robot bridge would
-//! (camera frames, robot state, lockstep `execute`) plus the simulator-only keys
+//! (camera frames, robot state and info, lockstep `execute`) plus the simulator-only keys
 //! (`sim/reset`, `sim/event`, `sim/truth`) and a liveliness token. See PROTOCOL.md.
 //!
 //! All requests are handled in order by one world thread that owns the world, so
@@ -13,8 +13,8 @@ use std::thread::JoinHandle;
 use gam_core::codec::{self, CodecError};
 use gam_core::keys::KeySpace;
 use gam_core::wire::{
-    ErrorCode, ErrorReply, EventRequest, ExecuteReply, ExecuteRequest, ResetRequest, TruthReply, TruthRequest,
-    WorldReply, PROTOCOL_VERSION,
+    ErrorCode, ErrorReply, EventRequest, ExecuteReply, ExecuteRequest, ResetRequest, RobotInfo, TruthReply,
+    TruthRequest, WorldReply, PROTOCOL_VERSION,
 };
 use zenoh::query::Query;
 use zenoh::{Session, Wait};
@@ -35,6 +35,7 @@ enum Kind {
     Frame,
     State,
     Execute,
+    Info,
     Reset,
     Event,
     Truth,
@@ -84,6 +85,7 @@ impl WorldServer {
             (Kind::Frame, keys.camera_frame(&camera)),
             (Kind::State, keys.robot_state()),
             (Kind::Execute, keys.robot_execute()),
+            (Kind::Info, keys.robot_info()),
             (Kind::Reset, keys.sim_reset()),
             (Kind::Event, keys.sim_event()),
             (Kind::Truth, keys.sim_truth()),
@@ -212,6 +214,14 @@ fn handle(
             Ok(frame.encode())
         }
         Kind::State => Ok(codec::encode_json(&world.state())),
+        Kind::Info => Ok(codec::encode_json(&RobotInfo {
+            v: PROTOCOL_VERSION,
+            control_period_s: world.control_period_s(),
+            cameras: vec![world.camera().clone()],
+            joints: world.config().robot.limits().to_vec(),
+            gripper_max_width_m: world.config().robot.max_gripper_width_m(),
+            simulated: true,
+        })),
         Kind::Execute => decode::<ExecuteRequest>(query).and_then(|req| {
             let steps = world.execute(&req.targets).map_err(|e: WorldError| e.to_reply())?;
             let state = world.state();

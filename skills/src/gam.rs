@@ -16,6 +16,7 @@ use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
 use async_trait::async_trait;
+use gam_bus::world::WorldClient;
 use gam_core::codec;
 use gam_core::keys::KeySpace;
 use gam_core::robot::RobotModel;
@@ -24,16 +25,15 @@ use gam_core::skill_wire::{
     TrackerReinit, ROLES,
 };
 use gam_core::wire::{ErrorCode, ErrorReply, Frame, PROTOCOL_VERSION};
-use gam_core::world_client::WorldClient;
 use gam_core::Intrinsics;
 use zenoh::Session;
 
-use crate::action::{GoalContext, Skill};
 use crate::grounder::{Grounder, GroundingInput, Prompt};
 use crate::head::{ActionHead, HeadContext, HeadOutput};
 use crate::observation::{ObservationBuilder, ObservationConfig, ObservationInput};
 use crate::perception::{RobotView, DEFAULT_ROBOT_MARGIN_M};
 use crate::tracker::{LabelledPoint, Tracker};
+use gam_bus::skill::{GoalContext, Skill};
 
 #[cfg(test)]
 mod e2e_tests;
@@ -48,12 +48,19 @@ pub struct GamConfig {
     pub camera: String,
     /// Actions executed per policy query (of the head's H).
     pub n_exec: usize,
+    /// The world's control period (its `robot/info`), until an execute reply says.
+    pub control_period_s: f64,
     pub observation: ObservationConfig,
 }
 
 impl Default for GamConfig {
     fn default() -> Self {
-        Self { camera: "front".into(), n_exec: 8, observation: ObservationConfig::default() }
+        Self {
+            camera: gam_core::wire::DEFAULT_CAMERA.into(),
+            n_exec: 8,
+            control_period_s: gam_core::wire::DEFAULT_CONTROL_PERIOD_S,
+            observation: ObservationConfig::default(),
+        }
     }
 }
 
@@ -117,7 +124,7 @@ impl GamSkill {
         head: HeadFactory,
         robot: RobotModel,
         config: GamConfig,
-    ) -> Result<Self, gam_core::bus::BusError> {
+    ) -> Result<Self, gam_bus::BusError> {
         let frame = world.frame(false).await?;
         if let Ok(mut slot) = tracker.lock() {
             slot.robot = Some(robot.clone());
@@ -210,7 +217,7 @@ impl Skill for GamSkill {
             Ok(s) => s,
             Err(e) => return internal(&goal, 0, started, format!("reading the robot state: {e}")),
         };
-        let control_period_s = 0.1f64.max(1e-3);
+        let control_period_s = self.config.control_period_s.max(1e-3);
         let mut period = control_period_s;
         for chunk in 0..goal.limits.max_chunks {
             let elapsed = started.elapsed().as_secs_f64();

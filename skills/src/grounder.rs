@@ -22,12 +22,12 @@ use std::sync::Mutex;
 use std::time::Duration;
 
 use async_trait::async_trait;
+use gam_bus::world::WorldClient;
 use gam_core::codec::{self, BlobRef, DType};
 use gam_core::geometry::{Box2, OrientedBox3, PixelPoint};
 use gam_core::nalgebra::{Quaternion, UnitQuaternion, Vector3};
 use gam_core::skill_wire::{GrounderPrompt, GrounderReply, GrounderRequest};
 use gam_core::wire::{instance_ids, Frame, PROTOCOL_VERSION};
-use gam_core::world_client::WorldClient;
 use gam_core::DepthImage;
 use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
@@ -98,7 +98,7 @@ pub trait Grounder: Send + Sync {
 }
 
 /// Channels of [`pixel_features`]: mean R, G, B and depth.
-pub const PIXEL_FEATURE_CHANNELS: usize = 4;
+pub use gam_core::layout::PIXEL_FEATURE_CHANNELS;
 
 /// Side of the square pixel block pooled into one feature cell.
 const FEATURE_BLOCK_PX: usize = 8;
@@ -352,9 +352,8 @@ impl Grounder for RemoteGrounder {
             &header,
             &[BlobRef { name: "rgb", dtype: DType::U8, shape: &shape, bytes: &frame.rgb.data }],
         );
-        let reply = gam_core::bus::query(&self.session, &self.key, bytes, self.timeout)
-            .await
-            .map_err(|e| err(e.to_string()))?;
+        let reply =
+            gam_bus::query(&self.session, &self.key, bytes, self.timeout).await.map_err(|e| err(e.to_string()))?;
         let (rep, blobs): (GrounderReply, _) = codec::decode_bulk(&reply).map_err(|e| err(e.to_string()))?;
         let n = prompts.len();
         if rep.boxes.len() != n || rep.boxes3d.len() != n || rep.scores.len() != n {

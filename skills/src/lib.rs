@@ -4,19 +4,19 @@
 //! object a 2D box, a metric oriented 3D box and a score, plus the depth map; the
 //! observation builder turns them into GAM's object-centric observation (image tokens,
 //! detection tokens, state-history token); an action head maps it to a chunk of
-//! absolute joint-position targets. The skill protocol (goal, feedback, result, cancel)
-//! serves any [`Skill`](crate) over zenoh.
+//! absolute joint-position targets. [`gam::GamSkill`] implements `gam_bus::skill::Skill`,
+//! so `gam_bus::skill::SkillServer` serves it over zenoh (goal, feedback, result, cancel).
 //!
 //! [`perception`] holds what the pixel-based components share: the robot self-filter
 //! (its pixels from the joint state), the table plane, a shading-robust colour, region
 //! growing and the oriented box fit used by the `vision` grounder and the `segment`
 //! tracker.
 
-pub mod action;
 pub mod gam;
 pub mod grounder;
 pub mod head;
-pub mod mmdit;
+#[cfg(feature = "mmdit")]
+pub mod mmdit_head;
 pub mod observation;
 pub mod perception;
 pub mod tracker;

@@ -17,7 +17,7 @@
 use gam_core::wire::ObjectKind;
 
 use super::colour::SegmentColour;
-use super::geom::{convex_hull, min_area_rect, polygon_area, Rect, Xy};
+use super::geom::{convex_hull, min_area_rect, polygon_area, xy, Rect, Xy};
 
 /// Shape cues of a segment (see the module docs).
 #[derive(Debug, Clone, PartialEq)]
@@ -138,7 +138,7 @@ pub fn shape(points: &[[f32; 3]]) -> Option<Shape> {
         return None;
     }
     let step = (points.len() / 4000).max(1);
-    let xy: Vec<Xy> = points.iter().step_by(step).map(super::segment::xy).collect();
+    let xy: Vec<Xy> = points.iter().step_by(step).map(xy).collect();
     let hull = convex_hull(&xy);
     let footprint = min_area_rect(&hull)?;
     // A sliver (a wall seen edge-on, cut off at a grazing angle) is no object.
@@ -159,7 +159,7 @@ pub fn shape(points: &[[f32; 3]]) -> Option<Shape> {
     let inner = |l: Xy| l[0].abs() < 0.3 * footprint.length_m && l[1].abs() < 0.3 * footprint.width_m;
     let mut inner_heights: Vec<f32> = Vec::new();
     for p in points {
-        let l = footprint.to_local(super::segment::xy(p));
+        let l = footprint.to_local(super::geom::xy(p));
         let iu = (((l[0] + hl) / cell).floor().max(0.0) as usize).min(nu - 1);
         let iv = (((l[1] + hw) / cell).floor().max(0.0) as usize).min(nv - 1);
         let t = &mut top[iu * nv + iv];

@@ -10,6 +10,11 @@
 /// A point of the base frame's xy plane, metres.
 pub type Xy = [f64; 2];
 
+/// The xy of a point.
+pub(crate) fn xy(p: &[f32; 3]) -> Xy {
+    [f64::from(p[0]), f64::from(p[1])]
+}
+
 /// Cross product of (b - a) and (c - a).
 fn cross(a: Xy, b: Xy, c: Xy) -> f64 {
     (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])

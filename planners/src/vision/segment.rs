@@ -25,7 +25,7 @@ use gam_core::PixelPoint;
 
 use super::colour::SegmentColour;
 use super::describe::{self, Shape};
-use super::geom::Xy;
+use super::geom::xy;
 
 /// Which pixels the white balance is estimated from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -658,9 +658,4 @@ fn describe_segment(
         shape,
         touches_border: x0 == 0 || y0 == 0 || x1 == w || y1 == h,
     }
-}
-
-/// The xy of a point.
-pub(crate) fn xy(p: &[f32; 3]) -> Xy {
-    [f64::from(p[0]), f64::from(p[1])]
 }

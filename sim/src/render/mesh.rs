@@ -8,7 +8,7 @@
 
 use std::f64::consts::TAU;
 
-use super::SolidGeometry;
+use super::solid::SolidGeometry;
 
 /// Segments around curved surfaces of revolution (cylinders, bowls, cups). For a radius
 /// of 0.1 m the chord sags at most 0.5 mm.

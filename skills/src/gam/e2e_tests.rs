@@ -6,20 +6,20 @@
 use std::sync::Arc;
 use std::time::Duration;
 
-use gam_core::bus::{self, BusConfig};
+use gam_bus::world::WorldClient;
+use gam_bus::{self as bus, BusConfig};
 use gam_core::keys::KeySpace;
 use gam_core::nalgebra::Point3;
 use gam_core::robot::RobotModel;
 use gam_core::skill_wire::{FrameRef, Outcome, SkillGoal, SkillLimits, SkillResult, SkillTarget};
 use gam_core::wire::{Appearance, Frame, ObjectKind, Predicate, SceneSpec, Surface, PROTOCOL_VERSION};
-use gam_core::world_client::WorldClient;
 use gam_core::PixelPoint;
 
 use super::{GamConfig, GamSkill, HeadFactory, TrackerSlot};
-use crate::action::{SkillClient, SkillServer};
 use crate::grounder::VisionGrounder;
 use crate::head::{ExpertConfig, ExpertHead};
 use crate::perception::test_scenes::*;
+use gam_bus::skill::{SkillClient, SkillServer};
 
 struct Rig {
     world: WorldClient,

@@ -13,8 +13,6 @@ use gam_core::camera::Intrinsics;
 use gam_core::nalgebra::{Isometry3, Point3, Vector3};
 use gam_core::robot::{PosedShape, Shape};
 
-use super::cell_pixel_start;
-
 /// Camera-frame depth (metres) in front of which robot geometry is clipped.
 pub(super) const NEAR_PLANE_M: f64 = 0.01;
 /// Sides of the polygons that stand in for circles (cylinder rims, sphere outlines).
@@ -303,6 +301,17 @@ impl SilhouetteRaster {
             }
         }
     }
+}
+
+/// First pixel (column or row) of cell `cell` along an axis of `dim` pixels split into
+/// `grid` cells: the first pixel whose centre lies in the cell. `cell = grid` gives `dim`.
+pub(super) fn cell_pixel_start(cell: usize, dim: usize, grid: usize) -> usize {
+    if grid == 0 {
+        return 0;
+    }
+    let s = (cell as f64 * dim as f64 / grid as f64 - 0.5).ceil().max(0.0);
+    // Clamped to [0, dim].
+    (s as usize).min(dim)
 }
 
 #[cfg(test)]

@@ -1,0 +1,433 @@
+//! The skill protocol: a long-running action (goal -> feedback... -> result, cancel by
+//! goal id) over zenoh, the [`Skill`] trait a server hosts, the [`SkillServer`] that
+//! serves any implementation, and the [`SkillClient`] that sends goals and notices a
+//! server that is gone (liveliness) within a second.
+
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use async_trait::async_trait;
+use gam_core::codec::{self, CodecError};
+use gam_core::keys::KeySpace;
+use gam_core::skill_wire::{CancelRequest, FailureCause, SkillFeedback, SkillGoal, SkillReply, SkillResult, ROLES};
+use gam_core::wire::{ErrorCode, ErrorReply, PROTOCOL_VERSION};
+use tokio::sync::{mpsc, watch};
+use zenoh::query::{ConsolidationMode, Query};
+use zenoh::sample::SampleKind;
+use zenoh::Session;
+
+/// What a running goal sees of its server: where to send feedback, and whether it
+/// was cancelled.
+#[derive(Debug, Clone)]
+pub struct GoalContext {
+    feedback: mpsc::UnboundedSender<SkillFeedback>,
+    cancel: watch::Receiver<bool>,
+}
+
+impl GoalContext {
+    /// A context and the ends its owner keeps: the feedback receiver and the cancel switch.
+    pub fn new() -> (Self, mpsc::UnboundedReceiver<SkillFeedback>, watch::Sender<bool>) {
+        let (tx, rx) = mpsc::unbounded_channel();
+        let (ctx, crx) = watch::channel(false);
+        (Self { feedback: tx, cancel: crx }, rx, ctx)
+    }
+
+    pub fn send_feedback(&self, feedback: SkillFeedback) {
+        let _ = self.feedback.send(feedback);
+    }
+
+    pub fn is_cancelled(&self) -> bool {
+        *self.cancel.borrow()
+    }
+}
+
+/// A skill a [`SkillServer`] can host.
+#[async_trait]
+pub trait Skill: Send + Sync {
+    /// Checks a goal before it is accepted; an error becomes the goal's error reply.
+    async fn validate(&self, goal: &SkillGoal) -> Result<(), ErrorReply>;
+    /// Runs an accepted goal to its result, sending feedback after every chunk and
+    /// stopping within one chunk of a cancel.
+    async fn run(&self, goal: SkillGoal, ctx: GoalContext) -> SkillResult;
+}
+
+/// The checks every goal gets, whatever the skill: an id, an operation, targets with
+/// known roles, finite points or boxes.
+pub fn validate_common(goal: &SkillGoal) -> Result<(), ErrorReply> {
+    let bad = |msg: String, field: String| Err(ErrorReply::new(ErrorCode::BadRequest, msg, Some(field)));
+    if goal.goal_id.is_empty() {
+        return bad("goal_id is empty".into(), "goal_id".into());
+    }
+    if goal.operation.trim().is_empty() {
+        return bad("operation is empty".into(), "operation".into());
+    }
+    if goal.targets.is_empty() {
+        return bad("the goal has no targets".into(), "targets".into());
+    }
+    for (i, t) in goal.targets.iter().enumerate() {
+        if !ROLES.contains(&t.role.as_str()) {
+            return bad(
+                format!("unknown role `{}` (known: {})", t.role, ROLES.join(", ")),
+                format!("targets[{i}].role"),
+            );
+        }
+        if t.points.is_empty() && t.box_2d.is_none() {
+            return bad("a target needs points or a box".into(), format!("targets[{i}].points"));
+        }
+        for (k, p) in t.points.iter().enumerate() {
+            if !p.x_px.is_finite() || !p.y_px.is_finite() {
+                return bad("point is not finite".into(), format!("targets[{i}].points[{k}]"));
+            }
+        }
+        if let Some(b) = &t.box_2d {
+            if !b.is_valid() {
+                return bad("box must be finite with x0 <= x1, y0 <= y1".into(), format!("targets[{i}].box"));
+            }
+        }
+        if goal.targets[..i].iter().any(|o| o.role == t.role) {
+            return bad(format!("role `{}` is given twice", t.role), format!("targets[{i}].role"));
+        }
+    }
+    if !(goal.limits.max_duration_s.is_finite() && goal.limits.max_duration_s > 0.0) || goal.limits.max_chunks == 0 {
+        return bad("limits must be positive".into(), "limits".into());
+    }
+    Ok(())
+}
+
+/// What went wrong on the client side.
+#[derive(Debug, thiserror::Error)]
+pub enum SkillError {
+    #[error("the skill refused the goal: {0}")]
+    Refused(ErrorReply),
+    /// The server disappeared (its liveliness token went away, or it never answered).
+    #[error("the skill `{skill}` is lost: {detail}")]
+    Lost { skill: String, detail: String },
+    #[error("zenoh: {0}")]
+    Zenoh(String),
+    #[error("undecodable reply: {0}")]
+    Decode(CodecError),
+    #[error("the reply stream ended without a result")]
+    NoResult,
+}
+
+struct Running {
+    goal_id: String,
+    cancel: watch::Sender<bool>,
+    done: watch::Receiver<bool>,
+}
+
+/// Serves one [`Skill`] on `<ns>/skill/<name>/goal` and `/cancel`, with a liveliness
+/// token `<ns>/alive/skill/<name>`. One goal runs at a time.
+pub struct SkillServer {
+    _goal: zenoh::query::Queryable<()>,
+    _cancel: zenoh::pubsub::Subscriber<()>,
+    _token: zenoh::liveliness::LivelinessToken,
+    name: String,
+}
+
+impl std::fmt::Debug for SkillServer {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SkillServer").field("name", &self.name).finish()
+    }
+}
+
+fn send_reply(query: &Query, reply: &SkillReply) -> bool {
+    use zenoh::Wait;
+    query.reply(query.key_expr().clone(), codec::encode_json(reply)).wait().is_ok()
+}
+
+fn send_error(query: &Query, reply: &ErrorReply) {
+    use zenoh::Wait;
+    tracing::warn!(error = %reply, "goal refused");
+    let _ = query.reply_err(codec::encode_json(reply)).wait();
+}
+
+impl SkillServer {
+    pub async fn start(
+        session: &Session,
+        keys: &KeySpace,
+        name: &str,
+        skill: Arc<dyn Skill>,
+    ) -> Result<Self, SkillError> {
+        let zerr = |e: zenoh::Error| SkillError::Zenoh(e.to_string());
+        let running: Arc<Mutex<Option<Running>>> = Arc::new(Mutex::new(None));
+        let handle = tokio::runtime::Handle::current();
+        let r2 = running.clone();
+        let goal = session
+            .declare_queryable(keys.skill_goal(name))
+            .callback(move |query| {
+                let skill = skill.clone();
+                let running = r2.clone();
+                handle.spawn(serve_goal(query, skill, running));
+            })
+            .await
+            .map_err(zerr)?;
+        let r3 = running.clone();
+        let cancel = session
+            .declare_subscriber(keys.skill_cancel(name))
+            .callback(move |sample| match codec::decode_json::<CancelRequest>(&sample.payload().to_bytes()) {
+                Ok(req) => {
+                    if let Ok(guard) = r3.lock() {
+                        if let Some(r) = guard.as_ref().filter(|r| r.goal_id == req.goal_id) {
+                            tracing::info!(goal_id = %req.goal_id, "cancel requested");
+                            let _ = r.cancel.send(true);
+                        }
+                    }
+                }
+                Err(e) => tracing::warn!(error = %e, "undecodable cancel"),
+            })
+            .await
+            .map_err(zerr)?;
+        let token = session.liveliness().declare_token(keys.alive(&format!("skill/{name}"))).await.map_err(zerr)?;
+        tracing::info!(skill = name, key = %keys.skill_goal(name), "skill serving");
+        Ok(Self { _goal: goal, _cancel: cancel, _token: token, name: name.into() })
+    }
+}
+
+async fn serve_goal(query: Query, skill: Arc<dyn Skill>, running: Arc<Mutex<Option<Running>>>) {
+    let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+    let goal: SkillGoal = match codec::decode_json(&bytes) {
+        Ok(g) => g,
+        Err(e) => return send_error(&query, &ErrorReply::from_codec(&e)),
+    };
+    if let Err(e) = validate_common(&goal) {
+        return send_error(&query, &e);
+    }
+    if let Err(e) = skill.validate(&goal).await {
+        return send_error(&query, &e);
+    }
+    // One goal at a time: refuse, or preempt the running one and wait for it to end.
+    let previous = {
+        let Ok(guard) = running.lock() else {
+            return send_error(&query, &ErrorReply::new(ErrorCode::Internal, "server state poisoned", None));
+        };
+        match guard.as_ref() {
+            Some(r) if !*r.done.borrow() => {
+                if !goal.preempt {
+                    return send_error(
+                        &query,
+                        &ErrorReply::new(
+                            ErrorCode::Busy,
+                            format!("goal `{}` is running; send with preempt = true to replace it", r.goal_id),
+                            Some("preempt".into()),
+                        ),
+                    );
+                }
+                let _ = r.cancel.send(true);
+                Some(r.done.clone())
+            }
+            _ => None,
+        }
+    };
+    if let Some(mut done) = previous {
+        while !*done.borrow() {
+            if done.changed().await.is_err() {
+                break;
+            }
+        }
+    }
+    let (ctx, mut feedback_rx, cancel_tx) = GoalContext::new();
+    let (done_tx, done_rx) = watch::channel(false);
+    {
+        let Ok(mut guard) = running.lock() else { return };
+        if guard.as_ref().is_some_and(|r| !*r.done.borrow()) {
+            // Another goal got in while this one waited.
+            return send_error(&query, &ErrorReply::new(ErrorCode::Busy, "another goal started first", None));
+        }
+        *guard = Some(Running { goal_id: goal.goal_id.clone(), cancel: cancel_tx, done: done_rx });
+    }
+    let goal_id = goal.goal_id.clone();
+    send_reply(&query, &SkillReply::Accepted { v: PROTOCOL_VERSION, goal_id: goal_id.clone() });
+    let started = Instant::now();
+    let run = tokio::spawn(async move { skill.run(goal, ctx).await });
+    let forward_query = &query;
+    let forward = async {
+        while let Some(feedback) = feedback_rx.recv().await {
+            send_reply(forward_query, &SkillReply::Feedback { v: PROTOCOL_VERSION, feedback });
+        }
+    };
+    let (result, ()) = tokio::join!(run, forward);
+    let result = result.unwrap_or_else(|e| {
+        SkillResult::failed(
+            &goal_id,
+            FailureCause::Internal,
+            format!("the skill task failed: {e}"),
+            0,
+            started.elapsed().as_secs_f64(),
+        )
+    });
+    tracing::info!(goal_id = %goal_id, outcome = ?result.outcome, cause = ?result.cause, chunks = result.chunks, "goal ended");
+    // Free the server before the result goes out: a client may send its next goal the
+    // moment it reads the result.
+    let _ = done_tx.send(true);
+    send_reply(&query, &SkillReply::Result { v: PROTOCOL_VERSION, result });
+    drop(query);
+}
+
+/// What a goal streams back.
+#[derive(Debug, Clone, PartialEq)]
+pub enum GoalEvent {
+    Feedback(SkillFeedback),
+    Result(SkillResult),
+}
+
+/// Sends goals to one skill.
+#[derive(Debug, Clone)]
+pub struct SkillClient {
+    session: Session,
+    keys: KeySpace,
+    name: String,
+}
+
+/// A goal in flight: its feedback stream, its result, its cancel.
+pub struct GoalHandle {
+    pub goal_id: String,
+    session: Session,
+    cancel_key: String,
+    skill: String,
+    replies: zenoh::handlers::FifoChannelHandler<zenoh::query::Reply>,
+    alive: zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
+    finished: bool,
+}
+
+impl std::fmt::Debug for GoalHandle {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("GoalHandle").field("goal_id", &self.goal_id).field("skill", &self.skill).finish()
+    }
+}
+
+impl SkillClient {
+    pub fn new(session: Session, keys: KeySpace, name: &str) -> Self {
+        Self { session, keys, name: name.into() }
+    }
+
+    /// Waits for the skill's liveliness token.
+    pub async fn wait_alive(&self, timeout: Duration) -> Result<(), crate::BusError> {
+        crate::wait_alive(&self.session, &self.keys.alive(&format!("skill/{}", self.name)), timeout).await
+    }
+
+    /// Sends a goal and waits until it is accepted or refused.
+    pub async fn send(&self, goal: &SkillGoal) -> Result<GoalHandle, SkillError> {
+        let zerr = |e: zenoh::Error| SkillError::Zenoh(e.to_string());
+        let alive_key = self.keys.alive(&format!("skill/{}", self.name));
+        let alive =
+            self.session.liveliness().declare_subscriber(alive_key.clone()).history(true).await.map_err(zerr)?;
+        // The skill must be there now (history replays its token).
+        let present = tokio::time::timeout(Duration::from_secs(1), alive.recv_async()).await;
+        match present {
+            Ok(Ok(s)) if s.kind() == SampleKind::Put => {}
+            _ => {
+                return Err(SkillError::Lost {
+                    skill: self.name.clone(),
+                    detail: format!("no liveliness token at `{alive_key}`"),
+                })
+            }
+        }
+        let timeout = Duration::from_secs_f64(goal.limits.max_duration_s.clamp(1.0, 86_400.0) + 30.0);
+        let replies = self
+            .session
+            .get(self.keys.skill_goal(&self.name))
+            .payload(codec::encode_json(goal))
+            .consolidation(ConsolidationMode::None)
+            .timeout(timeout)
+            .await
+            .map_err(zerr)?;
+        let mut handle = GoalHandle {
+            goal_id: goal.goal_id.clone(),
+            session: self.session.clone(),
+            cancel_key: self.keys.skill_cancel(&self.name),
+            skill: self.name.clone(),
+            replies,
+            alive,
+            finished: false,
+        };
+        match handle.next_reply().await? {
+            Some(SkillReply::Accepted { .. }) => Ok(handle),
+            Some(other) => Err(SkillError::Decode(CodecError::Schema {
+                field: "type".into(),
+                message: format!("expected `accepted` first, got {other:?}"),
+            })),
+            None => Err(SkillError::NoResult),
+        }
+    }
+
+    /// Sends a goal and waits for its result, handing each feedback to `on_feedback`.
+    pub async fn run(
+        &self,
+        goal: &SkillGoal,
+        mut on_feedback: impl FnMut(&SkillFeedback),
+    ) -> Result<SkillResult, SkillError> {
+        let mut handle = self.send(goal).await?;
+        loop {
+            match handle.next().await? {
+                GoalEvent::Feedback(f) => on_feedback(&f),
+                GoalEvent::Result(r) => return Ok(r),
+            }
+        }
+    }
+}
+
+impl GoalHandle {
+    async fn next_reply(&mut self) -> Result<Option<SkillReply>, SkillError> {
+        loop {
+            tokio::select! {
+                reply = self.replies.recv_async() => {
+                    let Ok(reply) = reply else { return Ok(None) };
+                    return match reply.into_result() {
+                        Ok(sample) => codec::decode_json::<SkillReply>(&sample.payload().to_bytes()).map(Some).map_err(SkillError::Decode),
+                        Err(err) => match codec::decode_json::<ErrorReply>(&err.payload().to_bytes()) {
+                            Ok(e) => Err(SkillError::Refused(e)),
+                            Err(e) => Err(SkillError::Decode(e)),
+                        },
+                    };
+                }
+                sample = self.alive.recv_async() => {
+                    match sample {
+                        Ok(s) if s.kind() == SampleKind::Delete => {
+                            return Err(SkillError::Lost { skill: self.skill.clone(), detail: "its liveliness token went away".into() });
+                        }
+                        Ok(_) => continue,
+                        Err(_) => return Err(SkillError::Lost { skill: self.skill.clone(), detail: "liveliness subscription closed".into() }),
+                    }
+                }
+            }
+        }
+    }
+
+    /// The next feedback or the result. After the result, calling again is an error.
+    pub async fn next(&mut self) -> Result<GoalEvent, SkillError> {
+        if self.finished {
+            return Err(SkillError::NoResult);
+        }
+        match self.next_reply().await? {
+            Some(SkillReply::Feedback { feedback, .. }) => Ok(GoalEvent::Feedback(feedback)),
+            Some(SkillReply::Result { result, .. }) => {
+                self.finished = true;
+                Ok(GoalEvent::Result(result))
+            }
+            Some(SkillReply::Accepted { .. }) => Box::pin(self.next()).await,
+            None => Err(SkillError::Lost {
+                skill: self.skill.clone(),
+                detail: "the reply stream ended without a result".into(),
+            }),
+        }
+    }
+
+    /// Asks the server to cancel this goal; the result (cancelled) still arrives.
+    pub async fn cancel(&self) -> Result<(), SkillError> {
+        let req = CancelRequest { v: PROTOCOL_VERSION, goal_id: self.goal_id.clone() };
+        self.session
+            .put(self.cancel_key.clone(), codec::encode_json(&req))
+            .await
+            .map_err(|e| SkillError::Zenoh(e.to_string()))
+    }
+
+    /// Waits for the result, dropping feedback.
+    pub async fn result(mut self) -> Result<SkillResult, SkillError> {
+        loop {
+            if let GoalEvent::Result(r) = self.next().await? {
+                return Ok(r);
+            }
+        }
+    }
+}

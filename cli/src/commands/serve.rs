@@ -1,0 +1,243 @@
+//! `gam serve ...`: components as their own processes.
+
+use std::path::PathBuf;
+
+use crate::bus_args::BusArgs;
+use anyhow::{Context, Result};
+use gam_bus as bus;
+use gam_core::robot::{ArmSpec, RobotModel};
+use gam_sim::server::WorldServer;
+use gam_sim::world::{World, WorldConfig};
+
+#[derive(Debug, clap::Args)]
+pub struct WorldArgs {
+    #[command(flatten)]
+    pub bus: BusArgs,
+    /// A robot URDF to use instead of the embedded Panda (same joint names).
+    #[arg(long, value_name = "FILE")]
+    pub urdf: Option<PathBuf>,
+    /// Simulated seconds per action target.
+    #[arg(long, default_value_t = 0.1)]
+    pub control_period_s: f64,
+    /// Do not serve `sim/truth`, as a real robot would not (the oracle planner, the
+    /// sim-truth grounder and tracker, and the sim evaluator then cannot run).
+    #[arg(long)]
+    pub no_truth: bool,
+}
+
+pub fn world(args: WorldArgs) -> Result<()> {
+    let mut config = WorldConfig::panda()?;
+    if let Some(path) = &args.urdf {
+        config.robot = RobotModel::from_urdf_file(path, ArmSpec::panda())?;
+    }
+    anyhow::ensure!(
+        args.control_period_s.is_finite() && args.control_period_s > 0.0,
+        "--control-period-s must be > 0, got {}",
+        args.control_period_s
+    );
+    config.control_period_s = args.control_period_s;
+    let keys = args.bus.keys()?;
+    let bus_config = args.bus.config(&format!("tcp/127.0.0.1:{}", bus::DEFAULT_PORT));
+    super::runtime()?.block_on(async move {
+        let session = bus::open(&bus_config).await.context("opening the zenoh session")?;
+        let options = gam_sim::server::ServeOptions { truth: !args.no_truth };
+        let server = WorldServer::start_with(&session, World::new(config), keys, options).await?;
+        tracing::info!(listen = ?bus_config.listen, connect = ?bus_config.connect, "gam world ready; Ctrl-C stops it");
+        tokio::signal::ctrl_c().await.context("waiting for Ctrl-C")?;
+        server.shutdown();
+        session.close().await.map_err(|e| anyhow::anyhow!("closing the session: {e}"))?;
+        Ok(())
+    })
+}
+
+/// Which grounder, tracker and head the skill runs, and its noise.
+#[derive(Debug, Clone, clap::Args)]
+pub struct SkillComponents {
+    /// Grounder: `vision` (pixels and depth), `sim-truth` (simulator truth), or
+    /// `remote=<key>` for a WildDet3D-style service.
+    #[arg(long, default_value = "vision")]
+    pub grounder: String,
+    /// Point tracker: `segment` (colour segments, robot self-filtered), `lk` (Lucas-Kanade
+    /// on pixels) or `sim-truth`.
+    #[arg(long, default_value = gam_skills::tracker::DEFAULT_TRACKER)]
+    pub tracker: String,
+    /// Action head: `expert` (scripted, from the grounded observation) or `mmdit=DIR`
+    /// (the MM-DiT network: DIR holds config.json, model.safetensors, stats.json and
+    /// embeddings.json; `gam head init DIR` writes one with random weights).
+    #[arg(long, default_value = "expert")]
+    pub head: String,
+    /// Offset added to every grounded 3D box centre, metres `x,y,z` (sim-truth grounder).
+    #[arg(long, value_name = "X,Y,Z", value_parser = parse_xyz)]
+    pub box_offset_m: Option<[f64; 3]>,
+    /// Gaussian noise on grounded box centres, metres (sim-truth grounder).
+    #[arg(long, default_value_t = 0.0)]
+    pub box_sigma_m: f64,
+    /// Actions executed per policy query.
+    #[arg(long, default_value_t = 8)]
+    pub n_exec: usize,
+    /// Seed of the grounder's noise and the point sampler.
+    #[arg(long, default_value_t = 0)]
+    pub skill_seed: u64,
+}
+
+fn parse_xyz(s: &str) -> Result<[f64; 3], String> {
+    let v: Vec<f64> =
+        s.split(',').map(|p| p.trim().parse::<f64>()).collect::<Result<_, _>>().map_err(|e| format!("`{s}`: {e}"))?;
+    <[f64; 3]>::try_from(v).map_err(|_| format!("`{s}`: expected three numbers x,y,z"))
+}
+
+/// How long a client waits for `robot/info` before it assumes the defaults (a bridge
+/// that does not serve it answers nothing).
+pub const INFO_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(2);
+
+/// Starts the GAM skill (and its tracker service) on `session`, talking to the world
+/// under `keys`.
+pub async fn start_gam_skill(
+    session: &zenoh::Session,
+    keys: &gam_core::keys::KeySpace,
+    c: &SkillComponents,
+) -> Result<(gam_bus::skill::SkillServer, gam_skills::gam::TrackerService)> {
+    use gam_bus::world::WorldClient;
+    use gam_skills::grounder::{Grounder, GroundingNoise, RemoteGrounder, SimTruthGrounder};
+    use gam_skills::head::{ExpertConfig, ExpertHead};
+    use std::sync::Arc;
+
+    let mut config = gam_skills::gam::GamConfig { n_exec: c.n_exec, ..Default::default() };
+    config.observation.seed = c.skill_seed;
+    let tracker = gam_skills::gam::TrackerSlot::new(gam_skills::tracker::by_name(&c.tracker)?);
+    // The head before the world: a directory that does not load fails before anything waits.
+    let robot = RobotModel::panda()?;
+    let head: gam_skills::gam::HeadFactory = match c.head.as_str() {
+        "expert" => {
+            let robot = robot.clone();
+            Box::new(move || Box::new(ExpertHead::new(robot.clone(), ExpertConfig::default())))
+        }
+        other => match other.strip_prefix("mmdit=") {
+            Some(dir) => {
+                let files = Arc::new(
+                    gam_mmdit::HeadFiles::load(std::path::Path::new(dir))
+                        .with_context(|| format!("loading the MM-DiT head from {dir}"))?,
+                );
+                gam_skills::mmdit_head::check_observation(&files, &config.observation)
+                    .map_err(|e| anyhow::anyhow!("the MM-DiT head in {dir} does not fit this skill: {e}"))?;
+                tracing::info!(
+                    dir,
+                    depth = files.model.config().depth,
+                    width = files.model.config().width,
+                    "MM-DiT head loaded"
+                );
+                let robot = robot.clone();
+                Box::new(move || Box::new(gam_skills::mmdit_head::MmditHead::new(files.clone(), robot.clone())))
+            }
+            None => anyhow::bail!("unknown head `{other}` (known: expert, mmdit=DIR)"),
+        },
+    };
+    let world = WorldClient::new(session.clone(), keys.clone(), gam_core::wire::DEFAULT_CAMERA);
+    world.wait_alive(std::time::Duration::from_secs(30)).await.context("waiting for the world (robot) to be alive")?;
+    let info = world.info_or_assumed(INFO_TIMEOUT).await.context("asking the world for robot/info")?;
+    let world = world.with_camera(info.camera_name());
+    config.camera = info.camera_name().to_owned();
+    config.control_period_s = info.control_period_s;
+    let grounder: Arc<dyn Grounder> = match c.grounder.as_str() {
+        gam_skills::grounder::VisionGrounder::NAME => Arc::new(gam_skills::grounder::VisionGrounder::default()),
+        "sim-truth" => Arc::new(SimTruthGrounder::new(
+            world.clone(),
+            GroundingNoise {
+                box_offset_m: c.box_offset_m.unwrap_or([0.0; 3]),
+                box_sigma_m: c.box_sigma_m,
+                depth_sigma_m: 0.0,
+                seed: c.skill_seed,
+            },
+        )),
+        other => match other.strip_prefix("remote=") {
+            Some(key) => Arc::new(RemoteGrounder::new(session.clone(), key, std::time::Duration::from_secs(10))),
+            None => anyhow::bail!("unknown grounder `{other}` (known: vision, sim-truth, remote=<key>)"),
+        },
+    };
+    let service = gam_skills::gam::TrackerService::start(session, keys, world.clone(), tracker.clone())
+        .await
+        .map_err(|e| anyhow::anyhow!("tracker service: {e}"))?;
+    let skill = gam_skills::gam::GamSkill::new(world, grounder, tracker, head, robot, config).await?;
+    let server = gam_bus::skill::SkillServer::start(session, keys, "gam", Arc::new(skill)).await?;
+    Ok((server, service))
+}
+
+#[derive(Debug, clap::Args)]
+pub struct SkillArgs {
+    #[command(flatten)]
+    pub bus: BusArgs,
+    #[command(flatten)]
+    pub components: SkillComponents,
+}
+
+pub fn skill(args: SkillArgs) -> Result<()> {
+    let keys = args.bus.keys()?;
+    let mut bus_config = args.bus.config("tcp/127.0.0.1:7448");
+    if bus_config.connect.is_empty() && bus_config.config_file.is_none() {
+        bus_config.connect = vec![format!("tcp/127.0.0.1:{}", bus::DEFAULT_PORT)];
+    }
+    super::runtime()?.block_on(async move {
+        let session = bus::open(&bus_config).await.context("opening the zenoh session")?;
+        let (server, service) = start_gam_skill(&session, &keys, &args.components).await?;
+        tracing::info!(listen = ?bus_config.listen, connect = ?bus_config.connect, "gam skill ready; Ctrl-C stops it");
+        tokio::signal::ctrl_c().await.context("waiting for Ctrl-C")?;
+        drop(server);
+        drop(service);
+        session.close().await.map_err(|e| anyhow::anyhow!("closing the session: {e}"))?;
+        Ok(())
+    })
+}
+
+#[derive(Debug, clap::Args)]
+pub struct PlannerArgs {
+    #[command(flatten)]
+    pub bus: BusArgs,
+    /// The planner to serve: `oracle`, `amnesic`, `vision`, `replay=DIR`, or a registered
+    /// name (`NAME=ARG`), as `gam eval --planner` takes it.
+    #[arg(long)]
+    pub planner: String,
+    /// The name it is served under (`<ns>/planner/<name>/...`); the planner's name (the
+    /// part of --planner before `=`) by default.
+    #[arg(long, value_name = "KEYNAME")]
+    pub name: Option<String>,
+}
+
+/// `gam serve planner`: any built-in planner on `<ns>/planner/<name>/{begin,select}`.
+pub fn planner(args: PlannerArgs) -> Result<()> {
+    use gam_bus::world::WorldClient;
+    use gam_planners::remote::PlannerServer;
+    use gam_planners::{PlannerEnv, Registry};
+
+    let keys = args.bus.keys()?;
+    let name = args.name.clone().unwrap_or_else(|| args.planner.split('=').next().unwrap_or_default().to_owned());
+    let mut bus_config = args.bus.config("tcp/127.0.0.1:7449");
+    if bus_config.connect.is_empty() && bus_config.config_file.is_none() {
+        bus_config.connect = vec![format!("tcp/127.0.0.1:{}", bus::DEFAULT_PORT)];
+    }
+    super::runtime()?.block_on(async move {
+        let session = bus::open(&bus_config).await.context("opening the zenoh session")?;
+        let world = WorldClient::new(session.clone(), keys, "front");
+        let env = PlannerEnv { world: world.clone() };
+        let planner = Registry::default().build(&args.planner, &env)?;
+        if planner.needs_instance_ids() {
+            // A simulator-only planner asks the world's truth: the world must be there.
+            world
+                .wait_alive(std::time::Duration::from_secs(30))
+                .await
+                .context("waiting for the world (a simulator-only planner asks its truth)")?;
+        }
+        let server = PlannerServer::new(&env, &name, planner)?;
+        tracing::info!(
+            prefix = server.prefix(),
+            listen = ?bus_config.listen,
+            connect = ?bus_config.connect,
+            "gam planner ready; Ctrl-C stops it"
+        );
+        tokio::select! {
+            served = server.serve() => served?,
+            stop = tokio::signal::ctrl_c() => stop.context("waiting for Ctrl-C")?,
+        }
+        session.close().await.map_err(|e| anyhow::anyhow!("closing the session: {e}"))?;
+        Ok(())
+    })
+}

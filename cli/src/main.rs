@@ -1,0 +1,151 @@
+//! The `gam` command line.
+
+use anyhow::Result;
+use clap::{Parser, Subcommand};
+
+mod bus_args;
+mod commands;
+
+#[derive(Debug, Parser)]
+#[command(name = "gam", version, about = "Run the Grounded Action Model as a long-horizon robot system")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Serve a component over zenoh as its own process.
+    Serve {
+        #[command(subcommand)]
+        what: Serve,
+    },
+    /// Print benchmark figures.
+    Bench {
+        #[command(subcommand)]
+        what: Bench,
+    },
+    /// Run the embedded world and skill, and sort four blocks through skill goals.
+    Demo(commands::demo::DemoArgs),
+    /// Evaluate scenarios (the four paper tasks by default): episodes.jsonl and reports.
+    Eval(commands::eval::EvalArgs),
+    /// Run one episode of a scenario with a readable trace.
+    Run(commands::eval::RunArgs),
+    /// Rebuild reports from episodes.jsonl; several directories side by side.
+    Report(commands::eval::ReportArgs),
+    /// Planners: ask a pointing model about image files.
+    Planner {
+        #[command(subcommand)]
+        what: PlannerCmd,
+    },
+    /// MM-DiT head directories.
+    Head {
+        #[command(subcommand)]
+        what: HeadCmd,
+    },
+    /// Scenario files: JSON schema, validation.
+    Scenario {
+        #[command(subcommand)]
+        what: commands::eval::ScenarioCmd,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+enum Serve {
+    /// The embedded tabletop world (camera, robot, simulator keys).
+    World(commands::serve::WorldArgs),
+    /// The GAM skill (goal / feedback / result / cancel) and its tracker service.
+    Skill(commands::serve::SkillArgs),
+    /// A planner (any built-in one) on `<ns>/planner/<name>/{begin,select}`.
+    Planner(commands::serve::PlannerArgs),
+}
+
+#[derive(Debug, Subcommand)]
+enum HeadCmd {
+    /// Write a head directory (config.json, model.safetensors, stats.json,
+    /// embeddings.json) with random weights, for `--head mmdit=DIR`.
+    Init(commands::head::InitArgs),
+}
+
+#[derive(Debug, Subcommand)]
+enum PlannerCmd {
+    /// Ask `molmo2=URL` one query about an image: print the raw answer and the parsed
+    /// points, and write the image with the points drawn on it.
+    Probe(commands::planner::ProbeArgs),
+}
+
+#[derive(Debug, Subcommand)]
+enum Bench {
+    /// Render 640x480 RGB + depth + instance frames of the benchmark scene.
+    Render(commands::bench::RenderArgs),
+    /// Skill goal -> first feedback round trip over loopback (protocol only).
+    SkillRtt(commands::bench::SkillRttArgs),
+    /// GAM observation building for a 640x480 frame and four objects.
+    Observation(commands::bench::ObservationArgs),
+    /// Time the vision planner's segmentation and selection on the paper scenarios.
+    Planner(commands::bench::PlannerArgs),
+    /// Time the vision grounder (with the robot self-filter) on the paper scenarios.
+    Grounder(commands::bench::GrounderArgs),
+    /// The default suite with and without --record: the overhead of recordings.
+    Record(commands::eval::BenchRecordArgs),
+    /// The MM-DiT head: ms per chunk for the paper and a reduced config, in candle and
+    /// (when torch is installed) in PyTorch on the same weights and inputs.
+    Head(commands::head::BenchHeadArgs),
+}
+
+/// Logs to stderr and ignores write errors: a closed stderr (a pipe whose reader left)
+/// must not take down the components this process hosts.
+struct LossyStderr;
+
+impl std::io::Write for LossyStderr {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        let _ = std::io::stderr().write_all(buf);
+        Ok(buf.len())
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        let _ = std::io::stderr().flush();
+        Ok(())
+    }
+}
+
+fn main() -> Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,zenoh=warn,k=warn")),
+        )
+        .with_writer(|| LossyStderr)
+        .init();
+    let cli = Cli::parse();
+    match cli.command {
+        Command::Serve { what: Serve::World(args) } => commands::serve::world(args),
+        Command::Serve { what: Serve::Skill(args) } => commands::serve::skill(args),
+        Command::Serve { what: Serve::Planner(args) } => commands::serve::planner(args),
+        Command::Bench { what: Bench::Render(args) } => commands::bench::render(args),
+        Command::Bench { what: Bench::SkillRtt(args) } => commands::bench::skill_rtt(args),
+        Command::Bench { what: Bench::Observation(args) } => commands::bench::observation(args),
+        Command::Bench { what: Bench::Planner(args) } => commands::bench::planner(args),
+        Command::Bench { what: Bench::Grounder(args) } => commands::bench::grounder(args),
+        Command::Bench { what: Bench::Record(args) } => commands::eval::bench_record(args),
+        Command::Bench { what: Bench::Head(args) } => commands::head::bench(args),
+        Command::Head { what: HeadCmd::Init(args) } => commands::head::init(args),
+        Command::Demo(args) => commands::demo::run(args),
+        Command::Eval(args) => commands::eval::eval(args),
+        Command::Run(args) => commands::eval::run(args),
+        Command::Report(args) => commands::eval::report_cmd(args),
+        Command::Planner { what: PlannerCmd::Probe(args) } => commands::planner::probe(args),
+        Command::Scenario { what } => commands::eval::scenario(what),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cli_parses() {
+        use clap::CommandFactory;
+        Cli::command().debug_assert();
+    }
+}

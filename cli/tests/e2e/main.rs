@@ -1,0 +1,20 @@
+//! End-to-end tests across crates and processes, in one test binary (one link instead
+//! of one per file). Each test that needs a server starts it itself (`gam serve world`,
+//! `gam serve skill`, ... on free loopback ports, from the `gam` binary cargo built for
+//! this package) and stops it when the test ends, also on failure.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+mod support;
+
+mod eval_runs;
+mod mmdit_head;
+mod molmo2_eval;
+mod molmo2_http;
+mod planner_over_zenoh;
+mod recording;
+mod remote_grounder;
+mod report_in_browser;
+mod skill_over_zenoh;
+mod vision_without_truth;
+mod world_over_zenoh;

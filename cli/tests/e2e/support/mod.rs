@@ -1,0 +1,131 @@
+//! Helpers for the end-to-end tests: start `gam` processes, pick free
+//! loopback ports, and stop children when a test ends (also when it fails); and a
+//! loopback chat-completions server for the Molmo2 planner ([`chat_server`]).
+
+pub mod chat_server;
+
+use std::net::TcpListener;
+use std::path::PathBuf;
+use std::process::{Child, Command, Stdio};
+use std::time::Duration;
+
+use gam_bus::{self as bus, BusConfig};
+use gam_core::keys::KeySpace;
+
+/// The `gam` binary cargo built for this test run (`CARGO_BIN_EXE_gam`: the binary of
+/// this package, built before its integration tests with the same features).
+pub fn gam_bin() -> PathBuf {
+    PathBuf::from(env!("CARGO_BIN_EXE_gam"))
+}
+
+/// A fresh directory path `gam-test-<name>-<pid>` under the temp dir (removed if it
+/// was there; not created).
+pub fn out_dir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("gam-test-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+/// Runs `gam <args>` to the end with warnings-only logs and returns its output.
+pub fn gam_output(args: &[&str]) -> std::process::Output {
+    match Command::new(gam_bin()).args(args).env("RUST_LOG", "warn").output() {
+        Ok(o) => o,
+        Err(e) => panic!("running {}: {e}", gam_bin().display()),
+    }
+}
+
+/// A loopback TCP port that was free a moment ago.
+pub fn free_port() -> u16 {
+    TcpListener::bind("127.0.0.1:0").and_then(|l| l.local_addr()).map(|a| a.port()).unwrap_or(0)
+}
+
+/// A child process that is killed when dropped.
+#[derive(Debug)]
+pub struct ChildGuard {
+    pub child: Child,
+}
+
+impl ChildGuard {
+    /// Kills the process now and waits for it.
+    pub fn kill(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+
+    /// Whether it is still running.
+    pub fn is_running(&mut self) -> bool {
+        matches!(self.child.try_wait(), Ok(None))
+    }
+}
+
+impl Drop for ChildGuard {
+    fn drop(&mut self) {
+        self.kill();
+    }
+}
+
+/// Starts `gam <args>` with its logs on this test's stderr.
+pub fn spawn_gam(args: &[&str]) -> ChildGuard {
+    let child = Command::new(gam_bin())
+        .args(args)
+        .env("RUST_LOG", "info,zenoh=warn,k=warn")
+        .stdin(Stdio::null())
+        .stdout(Stdio::inherit())
+        .stderr(Stdio::inherit())
+        .spawn();
+    match child {
+        Ok(child) => ChildGuard { child },
+        Err(e) => panic!("starting {}: {e}", gam_bin().display()),
+    }
+}
+
+/// Starts `gam serve world` listening on a fresh loopback port; returns the child and
+/// the port.
+pub fn spawn_world(namespace: &str) -> (ChildGuard, u16) {
+    let port = free_port();
+    let listen = format!("tcp/127.0.0.1:{port}");
+    let child = spawn_gam(&["serve", "world", "--listen", &listen, "--namespace", namespace]);
+    (child, port)
+}
+
+/// A client session connected to loopback `port`, once the world there is alive.
+pub async fn connect_and_wait_world(port: u16, keys: &KeySpace) -> zenoh::Session {
+    let session = match bus::open(&BusConfig::connect_to(port)).await {
+        Ok(s) => s,
+        Err(e) => panic!("opening a client session to port {port}: {e}"),
+    };
+    if let Err(e) = bus::wait_alive(&session, &keys.alive("world"), Duration::from_secs(60)).await {
+        panic!("the world on port {port} never came up: {e}");
+    }
+    session
+}
+
+/// Starts `gam serve skill` listening on a fresh port, connected to the world on
+/// `world_port`, with extra arguments; returns the child and its port.
+pub fn spawn_skill(namespace: &str, world_port: u16, extra: &[&str]) -> (ChildGuard, u16) {
+    let port = free_port();
+    let listen = format!("tcp/127.0.0.1:{port}");
+    let connect = format!("tcp/127.0.0.1:{world_port}");
+    let mut args = vec!["serve", "skill", "--listen", &listen, "--connect", &connect, "--namespace", namespace];
+    args.extend_from_slice(extra);
+    (spawn_gam(&args), port)
+}
+
+/// A client session connected to several loopback ports.
+pub async fn connect_to_ports(ports: &[u16]) -> zenoh::Session {
+    let cfg =
+        BusConfig { connect: ports.iter().map(|p| format!("tcp/127.0.0.1:{p}")).collect(), ..BusConfig::default() };
+    match bus::open(&cfg).await {
+        Ok(s) => s,
+        Err(e) => panic!("opening a client session to {ports:?}: {e}"),
+    }
+}
+
+/// The pixel where a base-frame point projects in a frame.
+pub fn project(frame: &gam_core::wire::Frame, p: [f64; 3]) -> gam_core::PixelPoint {
+    let cam = frame.camera();
+    match cam.project_base(&gam_core::nalgebra::Point3::new(p[0], p[1], p[2])) {
+        Some((px, _)) => px,
+        None => panic!("{p:?} does not project into the camera"),
+    }
+}
