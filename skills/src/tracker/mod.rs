@@ -9,9 +9,10 @@
 //! [`LkTracker`] ("lk"), a pyramidal Lucas-Kanade tracker on the RGB pixels, and
 //! [`SimTruthTracker`] ("sim-truth"), which follows the simulator's instance ids, for
 //! ablations. [`by_name`] builds one from its name. Reinit replaces all tracks of a
-//! tracker with new labelled points (DESIGN.md §5). A caller that knows the robot's
-//! joint state hands the tracker a [`RobotView`] for the next frame
-//! ([`Tracker::set_robot_view`]) so that it leaves the robot's pixels out.
+//! tracker with new labelled points (new points need a fresh first step, as in
+//! CoTracker3). A caller that knows the robot's joint state hands the tracker a
+//! [`RobotView`] for the next frame ([`Tracker::set_robot_view`]) so that it leaves the
+//! robot's pixels out.
 
 mod lk;
 mod segment;
