@@ -2,7 +2,7 @@
 //! 2.15 and diffusers 0.43, `mmdit/fixtures/`), loading errors, and the executable chunk.
 
 use std::collections::HashMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use candle_core::{Device, Tensor};
 
@@ -96,40 +96,19 @@ fn the_fixture_tells_a_wrong_chunk_order() {
     assert!(max_abs_diff(out[0].as_ref().unwrap(), &t["outputs.hidden_states"]) > 0.1);
 }
 
-struct TempDir(PathBuf);
-
-impl TempDir {
-    fn new(name: &str) -> Self {
-        let p = std::env::temp_dir().join(format!("gam-mmdit-{name}-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&p);
-        std::fs::create_dir_all(&p).unwrap();
-        Self(p)
-    }
-}
-
-impl Drop for TempDir {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.0);
-    }
-}
-
-fn tiny() -> MmditConfig {
-    MmditConfig::tiny()
-}
-
 #[test]
 fn loading_names_the_missing_tensor_the_wrong_shape_and_a_disagreeing_config() {
-    let dir = TempDir::new("load");
-    let c = tiny();
-    HeadFiles::write_random(&dir.0, &c, 1).unwrap();
-    HeadFiles::load(&dir.0).unwrap();
-    let path = dir.0.join(WEIGHTS_FILE);
+    let dir = tempfile::tempdir().unwrap();
+    let c = MmditConfig::tiny();
+    HeadFiles::write_random(dir.path(), &c, 1).unwrap();
+    HeadFiles::load(dir.path()).unwrap();
+    let path = dir.path().join(WEIGHTS_FILE);
     let good = weights::random(&c, 1).unwrap();
 
     let mut missing = good.clone();
     missing.remove("blocks.1.action.attn.to_v.weight");
     weights::save(&missing, &path).unwrap();
-    let e = HeadFiles::load(&dir.0).unwrap_err();
+    let e = HeadFiles::load(dir.path()).unwrap_err();
     assert!(matches!(&e, MmditError::MissingTensor { name, .. } if name == "blocks.1.action.attn.to_v.weight"), "{e}");
     assert!(e.to_string().contains("[16, 16]"), "{e}");
 
@@ -139,7 +118,7 @@ fn loading_names_the_missing_tensor_the_wrong_shape_and_a_disagreeing_config() {
         Tensor::zeros((8 * 16, 100), candle_core::DType::F32, &Device::Cpu).unwrap(),
     );
     weights::save(&wrong, &path).unwrap();
-    let e = HeadFiles::load(&dir.0).unwrap_err().to_string();
+    let e = HeadFiles::load(dir.path()).unwrap_err().to_string();
     assert!(e.contains("`det_adapter.weight` has shape [128, 100], the config expects [128, 576]"), "{e}");
 
     let mut extra = good.clone();
@@ -148,14 +127,14 @@ fn loading_names_the_missing_tensor_the_wrong_shape_and_a_disagreeing_config() {
         Tensor::zeros(3, candle_core::DType::F32, &Device::Cpu).unwrap(),
     );
     weights::save(&extra, &path).unwrap();
-    let e = HeadFiles::load(&dir.0).unwrap_err().to_string();
+    let e = HeadFiles::load(dir.path()).unwrap_err().to_string();
     assert!(e.contains("`blocks.7.action.attn.to_q.weight`") && e.contains("not part of"), "{e}");
 
     // The weights of width 16 under a config that says 32.
     weights::save(&good, &path).unwrap();
     let wider = MmditConfig { width: 32, cond_dim: 32, final_hidden: 32, ..c };
-    std::fs::write(dir.0.join("config.json"), serde_json::to_string(&wider).unwrap()).unwrap();
-    let e = HeadFiles::load(&dir.0).unwrap_err().to_string();
+    std::fs::write(dir.path().join("config.json"), serde_json::to_string(&wider).unwrap()).unwrap();
+    let e = HeadFiles::load(dir.path()).unwrap_err().to_string();
     assert!(
         e.contains("`image_adapter.weight` has shape [16, 4], the config expects [32, 4] ([width, feature_dim])"),
         "{e}"
@@ -165,10 +144,10 @@ fn loading_names_the_missing_tensor_the_wrong_shape_and_a_disagreeing_config() {
 
 #[test]
 fn loading_refuses_sidecars_of_the_wrong_size() {
-    let dir = TempDir::new("sidecar");
-    HeadFiles::write_random(&dir.0, &tiny(), 2).unwrap();
-    std::fs::write(dir.0.join("stats.json"), r#"{"action_mean": [0, 0], "action_std": [1, 1]}"#).unwrap();
-    let e = HeadFiles::load(&dir.0).unwrap_err().to_string();
+    let dir = tempfile::tempdir().unwrap();
+    HeadFiles::write_random(dir.path(), &MmditConfig::tiny(), 2).unwrap();
+    std::fs::write(dir.path().join("stats.json"), r#"{"action_mean": [0, 0], "action_std": [1, 1]}"#).unwrap();
+    let e = HeadFiles::load(dir.path()).unwrap_err().to_string();
     assert!(e.contains("stats.json") && e.contains("`action_mean` has 2 values"), "{e}");
 }
 

@@ -109,34 +109,11 @@ impl ActionHead for MmditHead {
 #[cfg(test)]
 #[allow(clippy::unwrap_used, clippy::expect_used)]
 mod tests {
-    use std::path::PathBuf;
-
     use gam_core::robot::PANDA_READY_Q;
     use gam_mmdit::MmditConfig;
 
     use super::*;
     use crate::observation::{descriptor_len, ObjectTokenInput};
-
-    struct TempDir(PathBuf);
-
-    impl TempDir {
-        fn new(name: &str) -> Self {
-            let p = std::env::temp_dir().join(format!("gam-mmdit-head-{name}-{}", std::process::id()));
-            let _ = std::fs::remove_dir_all(&p);
-            std::fs::create_dir_all(&p).unwrap();
-            Self(p)
-        }
-    }
-
-    impl Drop for TempDir {
-        fn drop(&mut self) {
-            let _ = std::fs::remove_dir_all(&self.0);
-        }
-    }
-
-    fn tiny() -> MmditConfig {
-        MmditConfig::tiny()
-    }
 
     fn observation(c: &MmditConfig, present: [bool; 2]) -> Observation {
         let g2 = c.grid * c.grid;
@@ -179,10 +156,10 @@ mod tests {
 
     #[test]
     fn the_head_gives_executable_chunks_that_depend_on_what_it_sees() {
-        let dir = TempDir::new("act");
-        let c = tiny();
-        HeadFiles::write_random(&dir.0, &c, 3).unwrap();
-        let files = Arc::new(HeadFiles::load(&dir.0).unwrap());
+        let dir = tempfile::tempdir().unwrap();
+        let c = MmditConfig::tiny();
+        HeadFiles::write_random(dir.path(), &c, 3).unwrap();
+        let files = Arc::new(HeadFiles::load(dir.path()).unwrap());
         let robot = RobotModel::panda().unwrap();
         let mut head = MmditHead::new(files.clone(), robot.clone());
         let ctx = HeadContext {
@@ -239,14 +216,14 @@ mod tests {
 
     #[test]
     fn an_operation_without_an_embedding_fails_naming_it() {
-        let dir = TempDir::new("emb");
-        let c = tiny();
-        HeadFiles::write_random(&dir.0, &c, 4).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let c = MmditConfig::tiny();
+        HeadFiles::write_random(dir.path(), &c, 4).unwrap();
         let mut texts = std::collections::BTreeMap::new();
         texts.insert("Pick up the cup".to_owned(), vec![0.5f32; 768]);
         let emb = gam_mmdit::Embeddings { encoder: c.sentence_encoder.clone(), texts, default: None };
-        std::fs::write(dir.0.join("embeddings.json"), serde_json::to_string(&emb).unwrap()).unwrap();
-        let files = Arc::new(HeadFiles::load(&dir.0).unwrap());
+        std::fs::write(dir.path().join("embeddings.json"), serde_json::to_string(&emb).unwrap()).unwrap();
+        let files = Arc::new(HeadFiles::load(dir.path()).unwrap());
         let head = MmditHead::new(files, RobotModel::panda().unwrap());
         assert!(head.inputs(&observation(&c, [true, true]), "pick  up the CUP").is_ok());
         let e = head.inputs(&observation(&c, [true, true]), "stack the blocks").unwrap_err();
