@@ -3,9 +3,9 @@
 //! It owns the transport and nothing of the vocabulary (that is `gam-core`): open
 //! sessions from our defaults (peer mode, loopback only, multicast scouting off) or from
 //! a standard zenoh JSON5 config file, query peers with typed error replies, announce or
-//! watch liveliness tokens; [`world`] is the typed client of the world protocol and
+//! watch liveliness tokens; [`world`] is the typed client of the world protocol,
 //! [`skill`] the long-running skill action (goal, feedback, result, cancel) with its
-//! server and client.
+//! server and client, and [`tracker`] the tracker service with its server and client.
 
 use std::path::PathBuf;
 use std::time::Duration;
@@ -18,6 +18,7 @@ use gam_core::codec::{self, CodecError};
 use gam_core::wire::ErrorReply;
 
 pub mod skill;
+pub mod tracker;
 pub mod world;
 
 pub use world::WorldClient;

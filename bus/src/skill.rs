@@ -277,6 +277,36 @@ pub struct SkillClient {
     session: Session,
     keys: KeySpace,
     name: String,
+    /// The skill's liveliness, watched from the first goal on (one subscription for the
+    /// client's life, so that a goal costs no liveliness round trip).
+    liveness: Arc<tokio::sync::OnceCell<Arc<Liveness>>>,
+}
+
+/// Whether the skill's liveliness token is there, kept current by a subscriber.
+struct Liveness {
+    _subscriber: zenoh::pubsub::Subscriber<()>,
+    alive: watch::Receiver<bool>,
+}
+
+impl std::fmt::Debug for Liveness {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Liveness").field("alive", &*self.alive.borrow()).finish()
+    }
+}
+
+impl Liveness {
+    async fn watch(session: &Session, key: &str) -> Result<Self, zenoh::Error> {
+        let (tx, rx) = watch::channel(false);
+        let subscriber = session
+            .liveliness()
+            .declare_subscriber(key)
+            .history(true)
+            .callback(move |sample| {
+                tx.send_replace(sample.kind() == SampleKind::Put);
+            })
+            .await?;
+        Ok(Self { _subscriber: subscriber, alive: rx })
+    }
 }
 
 /// A goal in flight: its feedback stream, its result, its cancel.
@@ -286,7 +316,9 @@ pub struct GoalHandle {
     cancel_key: String,
     skill: String,
     replies: zenoh::handlers::FifoChannelHandler<zenoh::query::Reply>,
-    alive: zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
+    alive: watch::Receiver<bool>,
+    /// Keeps the liveliness subscription while the goal runs.
+    _liveness: Arc<Liveness>,
     finished: bool,
 }
 
@@ -298,7 +330,7 @@ impl std::fmt::Debug for GoalHandle {
 
 impl SkillClient {
     pub fn new(session: Session, keys: KeySpace, name: &str) -> Self {
-        Self { session, keys, name: name.into() }
+        Self { session, keys, name: name.into(), liveness: Arc::new(tokio::sync::OnceCell::new()) }
     }
 
     /// Waits for the skill's liveliness token.
@@ -310,19 +342,20 @@ impl SkillClient {
     pub async fn send(&self, goal: &SkillGoal) -> Result<GoalHandle, SkillError> {
         let zerr = |e: zenoh::Error| SkillError::Zenoh(e.to_string());
         let alive_key = self.keys.alive(&format!("skill/{}", self.name));
-        let alive =
-            self.session.liveliness().declare_subscriber(alive_key.clone()).history(true).await.map_err(zerr)?;
-        // The skill must be there now (history replays its token).
-        let present = tokio::time::timeout(Duration::from_secs(1), alive.recv_async()).await;
-        match present {
-            Ok(Ok(s)) if s.kind() == SampleKind::Put => {}
-            _ => {
-                return Err(SkillError::Lost {
-                    skill: self.name.clone(),
-                    detail: format!("no liveliness token at `{alive_key}`"),
-                })
-            }
+        let liveness =
+            self.liveness.get_or_try_init(|| async { Liveness::watch(&self.session, &alive_key).await.map(Arc::new) });
+        let liveness = liveness.await.map_err(zerr)?.clone();
+        // The skill must be there now (the subscription's history brings its token).
+        let mut alive = liveness.alive.clone();
+        let present =
+            tokio::time::timeout(Duration::from_secs(1), alive.wait_for(|a| *a)).await.is_ok_and(|r| r.is_ok());
+        if !present {
+            return Err(SkillError::Lost {
+                skill: self.name.clone(),
+                detail: format!("no liveliness token at `{alive_key}`"),
+            });
         }
+        alive.mark_unchanged();
         let timeout = Duration::from_secs_f64(goal.limits.max_duration_s.clamp(1.0, 86_400.0) + 30.0);
         let replies = self
             .session
@@ -339,6 +372,7 @@ impl SkillClient {
             skill: self.name.clone(),
             replies,
             alive,
+            _liveness: liveness,
             finished: false,
         };
         match handle.next_reply().await? {
@@ -381,12 +415,12 @@ impl GoalHandle {
                         },
                     };
                 }
-                sample = self.alive.recv_async() => {
-                    match sample {
-                        Ok(s) if s.kind() == SampleKind::Delete => {
+                changed = self.alive.changed() => {
+                    match changed {
+                        Ok(()) if !*self.alive.borrow_and_update() => {
                             return Err(SkillError::Lost { skill: self.skill.clone(), detail: "its liveliness token went away".into() });
                         }
-                        Ok(_) => continue,
+                        Ok(()) => continue,
                         Err(_) => return Err(SkillError::Lost { skill: self.skill.clone(), detail: "liveliness subscription closed".into() }),
                     }
                 }

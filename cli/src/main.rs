@@ -56,6 +56,9 @@ enum Serve {
     World(commands::serve::WorldArgs),
     /// The GAM skill (goal / feedback / result / cancel) and its tracker service.
     Skill(commands::serve::SkillArgs),
+    /// A point tracker on `<ns>/tracker/<name>/{reinit,track,info}`, for a skill run with
+    /// `--tracker zenoh=<name>`.
+    Tracker(commands::serve::TrackerArgs),
     /// A planner (any built-in one) on `<ns>/planner/<name>/{begin,select}`.
     Planner(commands::serve::PlannerArgs),
 }
@@ -121,6 +124,7 @@ fn main() -> Result<()> {
     match cli.command {
         Command::Serve { what: Serve::World(args) } => commands::serve::world(args),
         Command::Serve { what: Serve::Skill(args) } => commands::serve::skill(args),
+        Command::Serve { what: Serve::Tracker(args) } => commands::serve::tracker(args),
         Command::Serve { what: Serve::Planner(args) } => commands::serve::planner(args),
         Command::Bench { what: Bench::Render(args) } => commands::bench::render(args),
         Command::Bench { what: Bench::SkillRtt(args) } => commands::bench::skill_rtt(args),

@@ -74,6 +74,12 @@ impl KeySpace {
     pub fn tracker_reinit(&self, tracker: &str) -> String {
         format!("{}/tracker/{tracker}/reinit", self.ns)
     }
+    pub fn tracker_track(&self, tracker: &str) -> String {
+        format!("{}/tracker/{tracker}/track", self.ns)
+    }
+    pub fn tracker_info(&self, tracker: &str) -> String {
+        format!("{}/tracker/{tracker}/info", self.ns)
+    }
     pub fn sim_reset(&self) -> String {
         format!("{}/sim/reset", self.ns)
     }

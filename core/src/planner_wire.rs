@@ -3,11 +3,10 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::codec::{self, Blob, BlobRef, CodecError, DType};
+use crate::codec::{self, CodecError};
 use crate::geometry::PixelPoint;
-use crate::image::{DepthImage, InstanceImage, Rgb8Image};
 use crate::keys::KeySpace;
-use crate::wire::{Frame, FrameHeader, ObjectKind, PROTOCOL_VERSION};
+use crate::wire::{frame_from_blobs, Frame, FrameBlobs, FrameHeader, ObjectKind, PROTOCOL_VERSION};
 
 /// How a target is asked for.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -162,39 +161,6 @@ pub struct DecodedSelect {
     pub context: Vec<Frame>,
 }
 
-struct FrameBytes {
-    rgb_name: String,
-    depth_name: String,
-    instance_name: String,
-    shape3: [usize; 3],
-    shape2: [usize; 2],
-    depth: Vec<u8>,
-    instance: Option<Vec<u8>>,
-}
-
-impl FrameBytes {
-    fn new(prefix: &str, f: &Frame) -> Self {
-        let (h, w) = (f.rgb.height_px as usize, f.rgb.width_px as usize);
-        Self {
-            rgb_name: format!("{prefix}.rgb"),
-            depth_name: format!("{prefix}.depth"),
-            instance_name: format!("{prefix}.instance"),
-            shape3: [h, w, 3],
-            shape2: [h, w],
-            depth: codec::f32_to_le_bytes(&f.depth.data),
-            instance: f.instance.as_ref().map(|i| codec::u16_to_le_bytes(&i.data)),
-        }
-    }
-
-    fn push<'a>(&'a self, f: &'a Frame, out: &mut Vec<BlobRef<'a>>) {
-        out.push(BlobRef { name: &self.rgb_name, dtype: DType::U8, shape: &self.shape3, bytes: &f.rgb.data });
-        out.push(BlobRef { name: &self.depth_name, dtype: DType::F32, shape: &self.shape2, bytes: &self.depth });
-        if let Some(inst) = &self.instance {
-            out.push(BlobRef { name: &self.instance_name, dtype: DType::U16, shape: &self.shape2, bytes: inst });
-        }
-    }
-}
-
 /// Encodes a select request; the frame headers of `header` are written from `frame` and
 /// `context` (one per `header.context`, in order; extra entries of either are dropped).
 pub fn encode_select_request(header: &PlannerSelectRequest, frame: &Frame, context: &[&Frame]) -> Vec<u8> {
@@ -204,12 +170,12 @@ pub fn encode_select_request(header: &PlannerSelectRequest, frame: &Frame, conte
     for (c, f) in header.context.iter_mut().zip(context) {
         c.frame = f.header.clone();
     }
-    let current = FrameBytes::new("frame", frame);
-    let ctx: Vec<FrameBytes> = context
+    let current = FrameBlobs::new("frame", frame);
+    let ctx: Vec<FrameBlobs> = context
         .iter()
         .take(header.context.len())
         .enumerate()
-        .map(|(i, f)| FrameBytes::new(&format!("context[{i}]"), f))
+        .map(|(i, f)| FrameBlobs::new(&format!("context[{i}]"), f))
         .collect();
     let mut blobs = Vec::new();
     current.push(frame, &mut blobs);
@@ -217,42 +183,6 @@ pub fn encode_select_request(header: &PlannerSelectRequest, frame: &Frame, conte
         b.push(f, &mut blobs);
     }
     codec::encode_bulk(&header, &blobs)
-}
-
-fn frame_from_blobs(prefix: &str, header: &FrameHeader, blobs: &[Blob]) -> Result<Frame, CodecError> {
-    let (w, h) = (header.intrinsics.width_px, header.intrinsics.height_px);
-    let (hu, wu) = (h as usize, w as usize);
-    let find = |suffix: &str, dtype: DType, shape: &[usize]| -> Result<Option<&Blob>, CodecError> {
-        let name = format!("{prefix}.{suffix}");
-        match blobs.iter().find(|b| b.name == name) {
-            None => Ok(None),
-            Some(b) if b.dtype == dtype && b.shape == shape => Ok(Some(b)),
-            Some(b) => Err(CodecError::Blob {
-                name,
-                message: format!(
-                    "expected {dtype:?} {shape:?} (the frame's intrinsics), got {:?} {:?}",
-                    b.dtype, b.shape
-                ),
-            }),
-        }
-    };
-    let missing = |suffix: &str| CodecError::Blob { name: format!("{prefix}.{suffix}"), message: "missing".into() };
-    let bad = |suffix: &str| {
-        let name = format!("{prefix}.{suffix}");
-        move |e: crate::image::ImageError| CodecError::Blob { name, message: e.to_string() }
-    };
-    let rgb = find("rgb", DType::U8, &[hu, wu, 3])?.ok_or_else(|| missing("rgb"))?;
-    let depth = find("depth", DType::F32, &[hu, wu])?.ok_or_else(|| missing("depth"))?;
-    let inst = find("instance", DType::U16, &[hu, wu])?;
-    Ok(Frame {
-        header: header.clone(),
-        rgb: Rgb8Image::from_raw(w, h, rgb.bytes.clone()).map_err(bad("rgb"))?,
-        depth: DepthImage::from_raw(w, h, codec::f32_from_le_bytes(&depth.bytes)).map_err(bad("depth"))?,
-        instance: inst
-            .map(|b| InstanceImage::from_raw(w, h, codec::u16_from_le_bytes(&b.bytes)))
-            .transpose()
-            .map_err(bad("instance"))?,
-    })
 }
 
 /// Decodes a select request: the version, the header (a bad field is named by its path)
@@ -272,7 +202,7 @@ pub fn decode_select_request(bytes: &[u8]) -> Result<DecodedSelect, CodecError> 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::{Intrinsics, Pose};
+    use crate::{DepthImage, InstanceImage, Intrinsics, Pose, Rgb8Image};
 
     fn frame(seq: u64, with_instance: bool) -> Frame {
         let (w, h) = (4, 3);

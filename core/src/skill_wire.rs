@@ -282,6 +282,89 @@ pub struct TrackerAck {
     pub frame_seq: u64,
 }
 
+/// A tracked point as of the tracker's latest frame (the rows of [`TrackReply`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrackedPoint {
+    /// The label it was given at reinit.
+    pub label: String,
+    /// Where the point is; for a point that is not visible, where it was last seen.
+    pub point: PixelPoint,
+    /// Whether the tracker sees the point on the latest frame. A point that is not
+    /// visible must not be used as if its position were current.
+    pub visible: bool,
+    /// The tracker's residual for the point, always finite; its unit depends on the
+    /// tracker (PROTOCOL.md, "Tracker").
+    pub error: f32,
+}
+
+/// The reinit part of a [`TrackRequest`]: replace all tracks with these points on the
+/// request's frame, unless the tracks were already initialised on frame `keep_seq` with
+/// the same roles (then they are kept).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrackReinit {
+    pub points: Vec<LabelledPoint>,
+    #[serde(default)]
+    pub keep_seq: Option<u64>,
+}
+
+/// `tracker/<name>/track` request header (bulk): follow the tracks into the frame whose
+/// header this is and whose arrays travel as blobs `frame.rgb`, `frame.depth` and
+/// (optional) `frame.instance`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrackRequest {
+    pub v: u32,
+    pub frame: crate::wire::FrameHeader,
+    /// The robot's state on this frame, so that the tracker leaves the robot's own pixels
+    /// out; without it the tracker sees the arm as part of the scene.
+    #[serde(default)]
+    pub state: Option<RobotState>,
+    /// Reinitialise on this frame first.
+    #[serde(default)]
+    pub reinit: Option<TrackReinit>,
+}
+
+/// The reply of `tracker/<name>/track`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrackReply {
+    pub v: u32,
+    pub tracker: String,
+    /// The frame the points are on.
+    pub frame_seq: u64,
+    /// Whether this request reinitialised the tracks.
+    pub reinitialised: bool,
+    /// The tracks, in the order of the reinit points.
+    pub points: Vec<TrackedPoint>,
+}
+
+/// The reply of `tracker/<name>/info`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrackerInfo {
+    pub v: u32,
+    pub tracker: String,
+    /// Whether the tracker needs the simulator's instance ids in every frame.
+    pub needs_instance_ids: bool,
+}
+
+/// Encodes a track request; `header.frame` is written from `frame`.
+pub fn encode_track_request(header: &TrackRequest, frame: &crate::wire::Frame) -> Vec<u8> {
+    let mut header = header.clone();
+    header.frame = frame.header.clone();
+    let bytes = crate::wire::FrameBlobs::new("frame", frame);
+    let mut blobs = Vec::new();
+    bytes.push(frame, &mut blobs);
+    crate::codec::encode_bulk(&header, &blobs)
+}
+
+/// Decodes a track request: the header (a bad field is named by its path) and the frame
+/// (a missing or misshapen blob is named, `frame.rgb`).
+pub fn decode_track_request(bytes: &[u8]) -> Result<(TrackRequest, crate::wire::Frame), crate::codec::CodecError> {
+    let (header, blobs): (TrackRequest, _) = crate::codec::decode_bulk(bytes)?;
+    let frame = crate::wire::frame_from_blobs("frame", &header.frame, &blobs)?;
+    Ok((header, frame))
+}
+
 /// A prompt to a remote grounder, WildDet3D style: a text, a box `[x0, y0, x1, y1]`, or
 /// points `(x, y, 1 | 0)` (1 = on the object, 0 = background), original pixels.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -314,4 +397,62 @@ pub struct GrounderReply {
     pub boxes3d: Vec<[f64; 10]>,
     /// (N): a score <= 0 means "not found" for that prompt.
     pub scores: Vec<f64>,
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used)]
+mod tests {
+    use super::*;
+    use crate::image::{DepthImage, InstanceImage, Rgb8Image};
+    use crate::wire::{Frame, FrameHeader, PROTOCOL_VERSION};
+    use crate::{Intrinsics, Pose};
+
+    fn frame(seq: u64) -> Frame {
+        let (w, h) = (4, 3);
+        let mut rgb = Rgb8Image::filled(w, h, 7);
+        rgb.put(1, 2, [1, 2, 3]);
+        Frame {
+            header: FrameHeader {
+                v: PROTOCOL_VERSION,
+                camera: "front".into(),
+                seq,
+                stamp_s: 0.5,
+                intrinsics: Intrinsics::from_hfov(w, h, 1.0),
+                T_base_camera: Pose::identity(),
+            },
+            rgb,
+            depth: DepthImage::filled(w, h, 1.5),
+            instance: Some(InstanceImage::filled(w, h, 11)),
+        }
+    }
+
+    #[test]
+    fn a_track_request_round_trips_with_its_frame() {
+        let f = frame(9);
+        let req = TrackRequest {
+            v: PROTOCOL_VERSION,
+            frame: frame(0).header,
+            state: None,
+            reinit: Some(TrackReinit { points: vec![LabelledPoint::new("object", 1.0, 2.0)], keep_seq: Some(8) }),
+        };
+        let (back, back_frame) = decode_track_request(&encode_track_request(&req, &f)).unwrap();
+        assert_eq!(back_frame, f);
+        assert_eq!(back.frame.seq, 9, "the header's frame is the frame sent");
+        assert_eq!(back.reinit, req.reinit);
+    }
+
+    #[test]
+    fn a_track_request_without_its_depth_names_the_blob() {
+        let f = frame(1);
+        let header = TrackRequest { v: PROTOCOL_VERSION, frame: f.header.clone(), state: None, reinit: None };
+        let shape = [3usize, 4, 3];
+        let blobs = [crate::codec::BlobRef {
+            name: "frame.rgb",
+            dtype: crate::codec::DType::U8,
+            shape: &shape,
+            bytes: &f.rgb.data,
+        }];
+        let err = decode_track_request(&crate::codec::encode_bulk(&header, &blobs)).unwrap_err();
+        assert!(err.to_string().contains("frame.depth"), "{err}");
+    }
 }

@@ -4,7 +4,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::camera::{CameraModel, Intrinsics};
-use crate::codec::{self, BlobRef, CodecError, DType};
+use crate::codec::{self, Blob, BlobRef, CodecError, DType};
 use crate::geometry::{OrientedBox3, Pose};
 use crate::image::{DepthImage, InstanceImage, Rgb8Image};
 use crate::robot::{JointLimit, ARM_DOF};
@@ -202,6 +202,82 @@ impl Frame {
             header,
         })
     }
+}
+
+/// A frame's arrays as named blobs `<prefix>.rgb`, `<prefix>.depth` and
+/// `<prefix>.instance`, for bulk messages that carry frames beside a header.
+#[derive(Debug)]
+pub struct FrameBlobs {
+    rgb_name: String,
+    depth_name: String,
+    instance_name: String,
+    shape3: [usize; 3],
+    shape2: [usize; 2],
+    depth: Vec<u8>,
+    instance: Option<Vec<u8>>,
+}
+
+impl FrameBlobs {
+    /// The blob bytes of `f` under `prefix`.
+    pub fn new(prefix: &str, f: &Frame) -> Self {
+        let (h, w) = (f.rgb.height_px as usize, f.rgb.width_px as usize);
+        Self {
+            rgb_name: format!("{prefix}.rgb"),
+            depth_name: format!("{prefix}.depth"),
+            instance_name: format!("{prefix}.instance"),
+            shape3: [h, w, 3],
+            shape2: [h, w],
+            depth: codec::f32_to_le_bytes(&f.depth.data),
+            instance: f.instance.as_ref().map(|i| codec::u16_to_le_bytes(&i.data)),
+        }
+    }
+
+    /// Appends the blobs (the RGB bytes are borrowed from `f`).
+    pub fn push<'a>(&'a self, f: &'a Frame, out: &mut Vec<BlobRef<'a>>) {
+        out.push(BlobRef { name: &self.rgb_name, dtype: DType::U8, shape: &self.shape3, bytes: &f.rgb.data });
+        out.push(BlobRef { name: &self.depth_name, dtype: DType::F32, shape: &self.shape2, bytes: &self.depth });
+        if let Some(inst) = &self.instance {
+            out.push(BlobRef { name: &self.instance_name, dtype: DType::U16, shape: &self.shape2, bytes: inst });
+        }
+    }
+}
+
+/// Rebuilds a frame from the blobs `<prefix>.rgb`, `<prefix>.depth` and, when present,
+/// `<prefix>.instance` of a bulk message; a missing or misshapen blob is named.
+pub fn frame_from_blobs(prefix: &str, header: &FrameHeader, blobs: &[Blob]) -> Result<Frame, CodecError> {
+    let (w, h) = (header.intrinsics.width_px, header.intrinsics.height_px);
+    let (hu, wu) = (h as usize, w as usize);
+    let find = |suffix: &str, dtype: DType, shape: &[usize]| -> Result<Option<&Blob>, CodecError> {
+        let name = format!("{prefix}.{suffix}");
+        match blobs.iter().find(|b| b.name == name) {
+            None => Ok(None),
+            Some(b) if b.dtype == dtype && b.shape == shape => Ok(Some(b)),
+            Some(b) => Err(CodecError::Blob {
+                name,
+                message: format!(
+                    "expected {dtype:?} {shape:?} (the frame's intrinsics), got {:?} {:?}",
+                    b.dtype, b.shape
+                ),
+            }),
+        }
+    };
+    let missing = |suffix: &str| CodecError::Blob { name: format!("{prefix}.{suffix}"), message: "missing".into() };
+    let bad = |suffix: &str| {
+        let name = format!("{prefix}.{suffix}");
+        move |e: crate::image::ImageError| CodecError::Blob { name, message: e.to_string() }
+    };
+    let rgb = find("rgb", DType::U8, &[hu, wu, 3])?.ok_or_else(|| missing("rgb"))?;
+    let depth = find("depth", DType::F32, &[hu, wu])?.ok_or_else(|| missing("depth"))?;
+    let inst = find("instance", DType::U16, &[hu, wu])?;
+    Ok(Frame {
+        header: header.clone(),
+        rgb: Rgb8Image::from_raw(w, h, rgb.bytes.clone()).map_err(bad("rgb"))?,
+        depth: DepthImage::from_raw(w, h, codec::f32_from_le_bytes(&depth.bytes)).map_err(bad("depth"))?,
+        instance: inst
+            .map(|b| InstanceImage::from_raw(w, h, codec::u16_from_le_bytes(&b.bytes)))
+            .transpose()
+            .map_err(bad("instance"))?,
+    })
 }
 
 /// Kinds of objects the world knows.

@@ -9,14 +9,17 @@
 //! The `sim` evaluator also judges every planner selection against the truth (the
 //! instance under a selected point, the place a destination point back-projects to), so
 //! that a failed step whose target was chosen wrong is blamed on the planner. This is
-//! evaluation only: planners never see it.
+//! evaluation only: planners never see it. What the right target of a query is and
+//! which predicates achieve a step come from `gam_scenarios::meaning`, which the oracle
+//! planner asks too.
 
 use std::io::{BufRead, Write};
 
 use gam_bus::world::WorldClient;
-use gam_core::planner_wire::{QueryForm, SelectAnswer, TargetQuery};
-use gam_core::wire::{instance_ids, Frame, ObjectTruth, Predicate, SimEvent};
-use gam_scenarios::{Step, Success, Trial};
+use gam_core::planner_wire::{SelectAnswer, TargetQuery};
+use gam_core::wire::{instance_ids, Frame, ObjectTruth, SimEvent};
+use gam_scenarios::meaning::{right_target, Achieved, RightTarget, StepCheck};
+use gam_scenarios::{Step, Trial};
 
 use crate::episode::StepCause;
 
@@ -105,51 +108,27 @@ impl Evaluator {
             let hit = inst.get(c, r);
             let depth = frame.depth.get(c, r);
             let at = (depth.is_finite()).then(|| camera.backproject_base(*p, f64::from(depth)));
-            let find = |id: &str| now.iter().find(|o| o.id == id);
-            let expect_instance = |id: Option<&ObjectTruth>| -> Option<String> {
-                match id {
-                    Some(o) if o.instance_id == hit => None,
-                    Some(o) => Some(format!("pointed at {} instead of {}", name_of(hit), o.id)),
-                    None => None,
+            let verdict = match right_target(q, start, &now) {
+                RightTarget::Object(o) => {
+                    (o.instance_id != hit).then(|| format!("pointed at {} instead of {}", name_of(hit), o.id))
                 }
-            };
-            let verdict = match q.form {
-                QueryForm::Object => expect_instance(q.referent.as_deref().and_then(find)),
-                QueryForm::CoveringCup => {
-                    let cup = q.referent.as_deref().and_then(find).and_then(|b| b.covered_by.clone());
-                    expect_instance(cup.as_deref().and_then(find))
-                }
-                QueryForm::AnyRemaining => {
-                    let ok = q.candidates.iter().filter_map(|id| find(id)).any(|o| {
-                        o.instance_id == hit
-                            && !o.held
-                            && !o.resting_on.as_deref().and_then(find).is_some_and(|s| s.kind.is_container())
-                    });
-                    (!ok).then(|| format!("pointed at {}, which is not a remaining candidate", name_of(hit)))
-                }
-                QueryForm::StartPosition => {
-                    let was = q.referent.as_deref().and_then(|id| start.iter().find(|o| o.id == id));
-                    match (was, at) {
-                        (Some(o), Some(at)) => {
-                            let d = (at.x - o.pose.translation_m[0]).hypot(at.y - o.pose.translation_m[1]);
-                            (d > SELECTION_PLACE_TOLERANCE_M)
-                                .then(|| format!("the point is {:.0} mm from where {} was at the start", d * 1e3, o.id))
-                        }
-                        _ => None,
+                RightTarget::AnyOf(objects) => (!objects.iter().any(|o| o.instance_id == hit))
+                    .then(|| format!("pointed at {}, which is not a remaining candidate", name_of(hit))),
+                RightTarget::StartPlace { object, xy_m } => at.and_then(|at| {
+                    let d = (at.x - xy_m[0]).hypot(at.y - xy_m[1]);
+                    (d > SELECTION_PLACE_TOLERANCE_M)
+                        .then(|| format!("the point is {:.0} mm from where {} was at the start", d * 1e3, object.id))
+                }),
+                RightTarget::FreeSpot { xy_m } => at.and_then(|at| {
+                    let d = (at.x - xy_m[0]).hypot(at.y - xy_m[1]);
+                    if hit != instance_ids::TABLE {
+                        Some(format!("the spot is on {}, not on the free table", name_of(hit)))
+                    } else {
+                        (d > 2.0 * SELECTION_PLACE_TOLERANCE_M)
+                            .then(|| format!("the spot is {:.0} mm from the asked place", d * 1e3))
                     }
-                }
-                QueryForm::FreeSpot => match (q.position_m, at) {
-                    (Some(want), Some(at)) => {
-                        let d = (at.x - want[0]).hypot(at.y - want[1]);
-                        if hit != instance_ids::TABLE {
-                            Some(format!("the spot is on {}, not on the free table", name_of(hit)))
-                        } else {
-                            (d > 2.0 * SELECTION_PLACE_TOLERANCE_M)
-                                .then(|| format!("the spot is {:.0} mm from the asked place", d * 1e3))
-                        }
-                    }
-                    _ => None,
-                },
+                }),
+                RightTarget::Unknown => None,
             };
             verdicts.push((sel.role.clone(), verdict));
         }
@@ -189,66 +168,12 @@ impl Evaluator {
                 return Ok((ok, (!ok).then_some(StepCause::NotAchieved)));
             }
         };
-        let mut predicates = Vec::new();
-        let mut count_groups: Vec<(usize, usize)> = Vec::new();
-        let mut uncovered = Vec::new();
-        for s in &step.success {
-            match s {
-                Success::Inside { object, container } => {
-                    predicates.push(Predicate::Inside { object: object.clone(), container: container.clone() })
-                }
-                Success::NearStart { object, tolerance_m } => {
-                    let o =
-                        start.iter().find(|o| &o.id == object).ok_or_else(|| format!("no start pose of `{object}`"))?;
-                    let p = o.pose.translation_m;
-                    predicates.push(Predicate::Near {
-                        object: object.clone(),
-                        position_m: [p[0], p[1]],
-                        tolerance_m: *tolerance_m,
-                    });
-                }
-                Success::Uncovered { block } => uncovered.push(block.clone()),
-                Success::InsideCount { objects, container } => {
-                    let from = predicates.len();
-                    for o in objects {
-                        predicates.push(Predicate::Inside { object: o.clone(), container: container.clone() });
-                    }
-                    count_groups.push((from, predicates.len()));
-                }
-            }
-        }
-        let order_index = predicates.len();
-        for b in &trial.uncover_order {
-            predicates.push(Predicate::Covered { block: b.clone() });
-        }
-        let extra = predicates.len();
-        for b in &uncovered {
-            predicates.push(Predicate::Covered { block: b.clone() });
-        }
-        let v = world.truth(&predicates).await.map_err(|e| e.to_string())?.values;
-        let mut ok = true;
-        let grouped: Vec<usize> = count_groups.iter().flat_map(|(a, b)| *a..*b).collect();
-        for (i, value) in v.iter().enumerate().take(order_index) {
-            if !grouped.contains(&i) && !value {
-                ok = false;
-            }
-        }
-        for (a, b) in &count_groups {
-            let n = v[*a..*b].iter().filter(|x| **x).count();
-            ok &= n > iteration as usize;
-        }
-        for (k, b) in uncovered.iter().enumerate() {
-            if v[extra + k] {
-                ok = false;
-            }
-            // Order rule: no block later in the order may already be uncovered.
-            if let Some(pos) = trial.uncover_order.iter().position(|x| x == b) {
-                let later_uncovered = (pos + 1..trial.uncover_order.len()).any(|j| !v[order_index + j]);
-                if later_uncovered {
-                    return Ok((false, Some(StepCause::WrongOrder)));
-                }
-            }
-        }
-        Ok((ok, None))
+        let check = StepCheck::new(trial, step, start)?;
+        let values = world.truth(&check.predicates).await.map_err(|e| e.to_string())?.values;
+        Ok(match check.achieved(&values, iteration) {
+            Achieved::Yes => (true, None),
+            Achieved::No => (false, None),
+            Achieved::WrongOrder => (false, Some(StepCause::WrongOrder)),
+        })
     }
 }

@@ -185,20 +185,6 @@ impl OraclePlanner {
     }
 }
 
-/// Whether the object rests in a container, directly or on something that does.
-fn in_container(all: &[ObjectTruth], o: &ObjectTruth) -> bool {
-    let mut cur = o.resting_on.clone();
-    for _ in 0..all.len() {
-        let Some(id) = cur else { return false };
-        let Some(s) = all.iter().find(|x| x.id == id) else { return false };
-        if s.kind.is_container() {
-            return true;
-        }
-        cur = s.resting_on.clone();
-    }
-    false
-}
-
 fn xy(o: &ObjectTruth) -> [f64; 2] {
     [o.pose.translation_m[0], o.pose.translation_m[1]]
 }
@@ -273,7 +259,7 @@ impl Planner for OraclePlanner {
                     .candidates
                     .iter()
                     .filter_map(|id| find(&now, id))
-                    .filter(|o| !o.held && !in_container(&now, o))
+                    .filter(|o| gam_scenarios::meaning::is_remaining(&now, o))
                     .find_map(|o| visible_point(request.frame, o.instance_id)),
                 QueryForm::FreeSpot => q.position_m.and_then(|p| project_xy(request.frame, p)),
             };

@@ -6,8 +6,11 @@
 //! trial counts. [`load_file`] validates it with errors that name file, line, column and
 //! field and suggest the closest valid name; [`Scenario::trial`] draws one trial's scene,
 //! events and steps from a seed, so every trial is reproducible. The paper's four Franka
-//! tasks ship in this crate's directory and are embedded ([`builtin`]).
+//! tasks ship in this crate's directory and are embedded ([`builtin`]). [`meaning`] says,
+//! once for everyone, what the right target of each query form is and when a step is
+//! achieved.
 
+pub mod meaning;
 pub mod schema;
 mod variants;
 

@@ -8,31 +8,29 @@
 //! from it ([`RobotView`], the self-filter): the tracker and the grounder get it with the
 //! frame, so that pixel-based ones never take the arm for an object.
 //!
-//! Also here: the tracker service (`<ns>/tracker/<name>/reinit`), so that the
-//! orchestrator (or anything else) can reinitialise the skill's tracker with new
-//! labelled points, as a CoTracker3 server would be reinitialised.
+//! The tracker is embedded ([`SkillTracker::Embedded`], served as a tracker service too,
+//! so that the orchestrator or anything else can reinitialise it with new labelled
+//! points) or a tracker service of its own ([`SkillTracker::Remote`]), sent each frame.
 
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
 use async_trait::async_trait;
+use gam_bus::tracker::TrackerClient;
 use gam_bus::world::WorldClient;
-use gam_core::codec;
-use gam_core::keys::KeySpace;
 use gam_core::robot::RobotModel;
 use gam_core::skill_wire::{
-    FailureCause, GroundedTarget, ObjectCloud, PromptPoint, SkillFeedback, SkillGoal, SkillResult, TrackerAck,
-    TrackerReinit, ROLES,
+    FailureCause, GroundedTarget, ObjectCloud, PromptPoint, SkillFeedback, SkillGoal, SkillResult, TrackReinit,
+    TrackRequest, ROLES,
 };
 use gam_core::wire::{ErrorCode, ErrorReply, Frame, PROTOCOL_VERSION};
 use gam_core::Intrinsics;
-use zenoh::Session;
 
 use crate::grounder::{Grounder, GroundingInput, Prompt};
 use crate::head::{ActionHead, HeadContext, HeadOutput};
 use crate::observation::{ObservationBuilder, ObservationConfig, ObservationInput};
 use crate::perception::{RobotView, DEFAULT_ROBOT_MARGIN_M};
-use crate::tracker::{LabelledPoint, Tracker};
+use crate::tracker::{LabelledPoint, TrackedPoint, TrackerSlot};
 use gam_bus::skill::{GoalContext, Skill};
 
 #[cfg(test)]
@@ -64,33 +62,33 @@ impl Default for GamConfig {
     }
 }
 
-/// The tracker and what it was last initialised on.
-pub struct TrackerSlot {
-    tracker: Box<dyn Tracker>,
-    /// The frame sequence number and labels of the last reinit.
-    reinit: Option<(u64, Vec<String>)>,
-    /// The robot model, for the self-filter of reinits through the tracker service (set
-    /// by [`GamSkill::new`]).
-    robot: Option<RobotModel>,
+/// The skill's tracker: embedded in this process (its slot is also served as a tracker
+/// service, so that the executor can reinitialise it) or a tracker service of its own.
+#[derive(Debug, Clone)]
+pub enum SkillTracker {
+    /// A tracker in this process.
+    Embedded(Arc<Mutex<TrackerSlot>>),
+    /// A tracker service (`<ns>/tracker/<name>/track`), e.g. `gam serve tracker`.
+    Remote {
+        client: TrackerClient,
+        /// From its `info`: whether it needs instance ids in the frames it is sent.
+        needs_instance_ids: bool,
+    },
 }
 
-impl std::fmt::Debug for TrackerSlot {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("TrackerSlot").field("tracker", &self.tracker.name()).field("reinit", &self.reinit).finish()
-    }
-}
-
-impl TrackerSlot {
-    pub fn new(tracker: Box<dyn Tracker>) -> Arc<Mutex<Self>> {
-        Arc::new(Mutex::new(Self { tracker, reinit: None, robot: None }))
-    }
-
-    pub fn name(&self) -> String {
-        self.tracker.name().to_owned()
+impl SkillTracker {
+    /// A remote tracker, once it is alive and has said what it needs.
+    pub async fn remote(client: TrackerClient, timeout: std::time::Duration) -> Result<Self, gam_bus::BusError> {
+        client.wait_alive(timeout).await?;
+        let info = client.info().await?;
+        Ok(Self::Remote { client, needs_instance_ids: info.needs_instance_ids })
     }
 
     fn needs_instance_ids(&self) -> bool {
-        self.tracker.name() == crate::tracker::SimTruthTracker::NAME
+        match self {
+            Self::Embedded(slot) => slot.lock().is_ok_and(|t| t.needs_instance_ids()),
+            Self::Remote { needs_instance_ids, .. } => *needs_instance_ids,
+        }
     }
 }
 
@@ -98,7 +96,7 @@ impl TrackerSlot {
 pub struct GamSkill {
     world: WorldClient,
     grounder: Arc<dyn Grounder>,
-    tracker: Arc<Mutex<TrackerSlot>>,
+    tracker: SkillTracker,
     head: HeadFactory,
     robot: RobotModel,
     config: GamConfig,
@@ -120,20 +118,22 @@ impl GamSkill {
     pub async fn new(
         world: WorldClient,
         grounder: Arc<dyn Grounder>,
-        tracker: Arc<Mutex<TrackerSlot>>,
+        tracker: SkillTracker,
         head: HeadFactory,
         robot: RobotModel,
         config: GamConfig,
     ) -> Result<Self, gam_bus::BusError> {
         let frame = world.frame(false).await?;
-        if let Ok(mut slot) = tracker.lock() {
-            slot.robot = Some(robot.clone());
+        if let SkillTracker::Embedded(slot) = &tracker {
+            if let Ok(mut slot) = slot.lock() {
+                slot.set_robot(robot.clone());
+            }
         }
         Ok(Self { world, grounder, tracker, head, robot, config, intrinsics: frame.header.intrinsics })
     }
 
     fn needs_instance_ids(&self) -> bool {
-        self.grounder.needs_instance_ids() || self.tracker.lock().is_ok_and(|t| t.needs_instance_ids())
+        self.grounder.needs_instance_ids() || self.tracker.needs_instance_ids()
     }
 
     /// The goal's targets in slot order (object, destination).
@@ -141,17 +141,9 @@ impl GamSkill {
         ROLES.iter().filter_map(|r| goal.targets.iter().find(|t| t.role == *r)).collect()
     }
 
-    /// Reinitialises the tracker from the goal's points unless it was just reinitialised
-    /// on the goal's frame with the goal's roles (through the tracker service).
-    fn prepare_tracker(&self, goal: &SkillGoal, frame: &Frame, robot: &Arc<RobotView>) -> Result<(), String> {
-        let mut slot = self.tracker.lock().map_err(|_| "tracker poisoned".to_string())?;
-        let roles: Vec<String> = Self::slots(goal).iter().map(|t| t.role.clone()).collect();
-        let goal_seq = goal.targets.first().and_then(|t| t.frame.seq);
-        if let (Some((seq, labels)), Some(goal_seq)) = (&slot.reinit, goal_seq) {
-            if *seq == goal_seq && *labels == roles {
-                return Ok(());
-            }
-        }
+    /// The goal's points as labelled tracker points (a target given by a box alone is
+    /// prompted at the box's centre).
+    fn reinit_points(goal: &SkillGoal) -> Vec<LabelledPoint> {
         let mut points = Vec::new();
         for t in Self::slots(goal) {
             if t.points.is_empty() {
@@ -164,10 +156,45 @@ impl GamSkill {
                 points.push(LabelledPoint::new(t.role.clone(), p.x_px, p.y_px));
             }
         }
-        slot.tracker.set_robot_view(Some(robot.clone()));
-        slot.tracker.reinit(frame, &points).map_err(|e| e.to_string())?;
-        slot.reinit = Some((frame.header.seq, roles));
-        Ok(())
+        points
+    }
+
+    /// One tracking step: on the first chunk the tracker is reinitialised from the
+    /// goal's points, unless it was just reinitialised on the goal's frame with the goal's
+    /// roles (through the tracker service); then the tracks follow into `frame`.
+    async fn track(
+        &self,
+        goal: &SkillGoal,
+        first: bool,
+        frame: &Frame,
+        state: &gam_core::wire::RobotState,
+        robot: &Arc<RobotView>,
+    ) -> Result<Vec<TrackedPoint>, String> {
+        let reinit = first.then(|| TrackReinit {
+            points: Self::reinit_points(goal),
+            keep_seq: goal.targets.first().and_then(|t| t.frame.seq),
+        });
+        match &self.tracker {
+            SkillTracker::Embedded(slot) => {
+                let roles: Vec<String> = Self::slots(goal).iter().map(|t| t.role.clone()).collect();
+                let mut slot = slot.lock().map_err(|_| "tracker poisoned".to_string())?;
+                slot.track(frame, Some(robot.clone()), reinit.as_ref(), &roles)
+                    .map(|(points, _)| points)
+                    .map_err(|e| e.to_string())
+            }
+            SkillTracker::Remote { client, .. } => {
+                let req = TrackRequest {
+                    v: PROTOCOL_VERSION,
+                    frame: frame.header.clone(),
+                    state: Some(state.clone()),
+                    reinit,
+                };
+                match client.track(&req, frame).await {
+                    Ok(reply) => Ok(reply.points),
+                    Err(e) => Err(format!("tracker `{}`: {e}", client.name())),
+                }
+            }
+        }
     }
 }
 
@@ -251,26 +278,9 @@ impl Skill for GamSkill {
                 state.gripper_width_m,
                 DEFAULT_ROBOT_MARGIN_M,
             ));
-            let tracked = {
-                if chunk == 0 {
-                    if let Err(e) = self.prepare_tracker(&goal, &frame, &robot_view) {
-                        return internal(&goal, chunk, started, format!("tracker reinit: {e}"));
-                    }
-                }
-                let Ok(mut slot) = self.tracker.lock() else {
-                    return internal(&goal, chunk, started, "tracker poisoned");
-                };
-                let same_frame = slot.reinit.as_ref().is_some_and(|(seq, _)| *seq == frame.header.seq);
-                let r = if same_frame {
-                    Ok(slot.tracker.points())
-                } else {
-                    slot.tracker.set_robot_view(Some(robot_view.clone()));
-                    slot.tracker.update(&frame)
-                };
-                match r {
-                    Ok(t) => t,
-                    Err(e) => return internal(&goal, chunk, started, format!("tracker update: {e}")),
-                }
+            let tracked = match self.track(&goal, chunk == 0, &frame, &state, &robot_view).await {
+                Ok(t) => t,
+                Err(e) => return internal(&goal, chunk, started, e),
             };
             let prompts: Vec<Prompt> = slots
                 .iter()
@@ -367,108 +377,4 @@ impl Skill for GamSkill {
             started.elapsed().as_secs_f64(),
         )
     }
-}
-
-/// Serves `<ns>/tracker/<name>/reinit` for a tracker slot: the points are placed on the
-/// world's latest frame (which must be the named frame when a `seq` is given).
-#[derive(Debug)]
-pub struct TrackerService {
-    _queryable: zenoh::query::Queryable<()>,
-    _token: zenoh::liveliness::LivelinessToken,
-}
-
-impl TrackerService {
-    pub async fn start(
-        session: &Session,
-        keys: &KeySpace,
-        world: WorldClient,
-        slot: Arc<Mutex<TrackerSlot>>,
-    ) -> Result<Self, zenoh::Error> {
-        let name = slot.lock().map(|s| s.name()).unwrap_or_default();
-        let handle = tokio::runtime::Handle::current();
-        let tracker_name = name.clone();
-        let queryable = session
-            .declare_queryable(keys.tracker_reinit(&name))
-            .callback(move |query| {
-                let world = world.clone();
-                let slot = slot.clone();
-                let name = tracker_name.clone();
-                handle.spawn(async move {
-                    use zenoh::Wait;
-                    let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
-                    let result = reinit(&bytes, &world, &slot, &name).await;
-                    let _ = match result {
-                        Ok(ack) => query.reply(query.key_expr().clone(), codec::encode_json(&ack)).wait(),
-                        Err(e) => query.reply_err(codec::encode_json(&e)).wait(),
-                    };
-                });
-            })
-            .await?;
-        let token = session.liveliness().declare_token(keys.alive(&format!("tracker/{name}"))).await?;
-        Ok(Self { _queryable: queryable, _token: token })
-    }
-}
-
-async fn reinit(
-    bytes: &[u8],
-    world: &WorldClient,
-    slot: &Mutex<TrackerSlot>,
-    name: &str,
-) -> Result<TrackerAck, ErrorReply> {
-    let req: TrackerReinit = codec::decode_json(bytes).map_err(|e| ErrorReply::from_codec(&e))?;
-    let with_instance = slot.lock().is_ok_and(|s| s.needs_instance_ids());
-    let frame = world
-        .frame(with_instance)
-        .await
-        .map_err(|e| ErrorReply::new(ErrorCode::Internal, format!("reading the frame: {e}"), None))?;
-    if frame.header.camera != req.frame.camera {
-        return Err(ErrorReply::new(
-            ErrorCode::BadRequest,
-            format!("unknown frame: camera `{}` (this tracker sees `{}`)", req.frame.camera, frame.header.camera),
-            Some("frame.camera".into()),
-        ));
-    }
-    if let Some(seq) = req.frame.seq {
-        if seq != frame.header.seq {
-            return Err(ErrorReply::new(
-                ErrorCode::InvalidState,
-                format!("frame {seq} is not the latest frame ({})", frame.header.seq),
-                Some("frame.seq".into()),
-            ));
-        }
-    }
-    let points: Vec<LabelledPoint> =
-        req.points.iter().map(|p| LabelledPoint::new(p.label.clone(), p.point.x_px, p.point.y_px)).collect();
-    // The robot's own pixels on this frame, when the skill has told the slot its model.
-    let model = slot.lock().map_err(|_| ErrorReply::new(ErrorCode::Internal, "tracker poisoned", None))?.robot.clone();
-    let view = match model {
-        Some(mut robot) => {
-            let state = world
-                .state()
-                .await
-                .map_err(|e| ErrorReply::new(ErrorCode::Internal, format!("reading the robot state: {e}"), None))?;
-            let camera = frame.camera();
-            Some(Arc::new(RobotView::compute(
-                &mut robot,
-                &camera,
-                &state.q_rad,
-                state.gripper_width_m,
-                DEFAULT_ROBOT_MARGIN_M,
-            )))
-        }
-        None => None,
-    };
-    let mut s = slot.lock().map_err(|_| ErrorReply::new(ErrorCode::Internal, "tracker poisoned", None))?;
-    s.tracker.set_robot_view(view);
-    s.tracker
-        .reinit(&frame, &points)
-        .map_err(|e| ErrorReply::new(ErrorCode::BadRequest, e.to_string(), Some("points".into())))?;
-    let mut labels: Vec<String> = Vec::new();
-    for r in ROLES {
-        if points.iter().any(|p| p.label == r) {
-            labels.push(r.to_owned());
-        }
-    }
-    s.reinit = Some((frame.header.seq, labels));
-    Ok(TrackerAck { v: PROTOCOL_VERSION, tracker: name.to_owned(), points: points.len(), frame_seq: frame.header.seq })
 }

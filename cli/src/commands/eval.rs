@@ -40,7 +40,8 @@ pub struct RunOptions {
     /// Use a world and skill already serving (connect with --connect) instead of the embedded ones.
     #[arg(long)]
     pub external: bool,
-    /// Endpoints of external components.
+    /// Endpoints of external components: with --external the world and skill; without,
+    /// other services the embedded skill uses (a tracker for `--tracker zenoh=NAME`).
     #[arg(long = "connect", value_name = "ENDPOINT")]
     pub connect: Vec<String>,
     #[arg(long, default_value = "gam/panda")]
@@ -140,7 +141,7 @@ pub fn load_scenarios(paths: &[PathBuf]) -> Result<Vec<Scenario>> {
 
 struct Hosted {
     _world: Option<WorldServer>,
-    _skill: Option<(gam_bus::skill::SkillServer, gam_skills::gam::TrackerService)>,
+    _skill: Option<(gam_bus::skill::SkillServer, Option<gam_bus::tracker::TrackerServer>)>,
     session: zenoh::Session,
 }
 
@@ -172,7 +173,7 @@ async fn components(opts: &RunOptions, record_dir: Option<&Path>) -> Result<(Com
         let cfg = BusConfig { connect: opts.connect.clone(), ..BusConfig::default() };
         (bus::open(&cfg).await?, None, None)
     } else {
-        let session = bus::open(&BusConfig::default()).await?;
+        let session = bus::open(&BusConfig { connect: opts.connect.clone(), ..BusConfig::default() }).await?;
         let world = WorldServer::start(&session, World::new(WorldConfig::panda()?), keys.clone()).await?;
         let skill = super::serve::start_gam_skill(&session, &keys, &opts.skill).await?;
         (session, Some(world), Some(skill))
@@ -189,7 +190,7 @@ async fn components(opts: &RunOptions, record_dir: Option<&Path>) -> Result<(Com
         Components {
             world,
             skill,
-            tracker: opts.skill.tracker.clone(),
+            tracker: super::serve::tracker_service_name(&opts.skill.tracker).to_owned(),
             planner,
             evaluator,
             grounder_name: opts.skill.grounder.clone(),

@@ -58,7 +58,8 @@ pub struct SkillComponents {
     #[arg(long, default_value = "vision")]
     pub grounder: String,
     /// Point tracker: `segment` (colour segments, robot self-filtered), `lk` (Lucas-Kanade
-    /// on pixels) or `sim-truth`.
+    /// on pixels), `sim-truth`, or `zenoh=NAME` for a tracker service served as
+    /// `<ns>/tracker/NAME/...` (e.g. `gam serve tracker`).
     #[arg(long, default_value = gam_skills::tracker::DEFAULT_TRACKER)]
     pub tracker: String,
     /// Action head: `expert` (scripted, from the grounded observation) or `mmdit=DIR`
@@ -90,13 +91,28 @@ fn parse_xyz(s: &str) -> Result<[f64; 3], String> {
 /// that does not serve it answers nothing).
 pub const INFO_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(2);
 
-/// Starts the GAM skill (and its tracker service) on `session`, talking to the world
-/// under `keys`.
+/// The prefix of `--tracker` that names a tracker service instead of a built-in tracker.
+const TRACKER_SERVICE_PREFIX: &str = "zenoh=";
+
+/// The name the tracker of a `--tracker` value is served under (`<ns>/tracker/<name>/...`):
+/// the built-in tracker's name, or NAME of `zenoh=NAME`.
+pub fn tracker_service_name(spec: &str) -> &str {
+    spec.strip_prefix(TRACKER_SERVICE_PREFIX).unwrap_or(spec)
+}
+
+/// How long the skill waits for a tracker service named by `--tracker zenoh=NAME`.
+const TRACKER_ALIVE_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(30);
+
+/// How long one request to a tracker service may take.
+const TRACKER_REQUEST_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(10);
+
+/// Starts the GAM skill on `session`, talking to the world under `keys`; with a built-in
+/// tracker, also that tracker's service (returned with the skill's server).
 pub async fn start_gam_skill(
     session: &zenoh::Session,
     keys: &gam_core::keys::KeySpace,
     c: &SkillComponents,
-) -> Result<(gam_bus::skill::SkillServer, gam_skills::gam::TrackerService)> {
+) -> Result<(gam_bus::skill::SkillServer, Option<gam_bus::tracker::TrackerServer>)> {
     use gam_bus::world::WorldClient;
     use gam_skills::grounder::{Grounder, GroundingNoise, RemoteGrounder, SimTruthGrounder};
     use gam_skills::head::{ExpertConfig, ExpertHead};
@@ -104,7 +120,11 @@ pub async fn start_gam_skill(
 
     let mut config = gam_skills::gam::GamConfig { n_exec: c.n_exec, ..Default::default() };
     config.observation.seed = c.skill_seed;
-    let tracker = gam_skills::gam::TrackerSlot::new(gam_skills::tracker::by_name(&c.tracker)?);
+    // A built-in tracker's name fails here, before anything waits.
+    let slot = match c.tracker.strip_prefix(TRACKER_SERVICE_PREFIX) {
+        Some(_) => None,
+        None => Some(gam_skills::tracker::TrackerSlot::new(gam_skills::tracker::by_name(&c.tracker)?)),
+    };
     // The head before the world: a directory that does not load fails before anything waits.
     let robot = RobotModel::panda()?;
     let head: gam_skills::gam::HeadFactory = match c.head.as_str() {
@@ -154,9 +174,24 @@ pub async fn start_gam_skill(
             None => anyhow::bail!("unknown grounder `{other}` (known: vision, sim-truth, remote=<key>)"),
         },
     };
-    let service = gam_skills::gam::TrackerService::start(session, keys, world.clone(), tracker.clone())
-        .await
-        .map_err(|e| anyhow::anyhow!("tracker service: {e}"))?;
+    let (tracker, service) = match slot {
+        Some(slot) => {
+            let backend = gam_skills::tracker::SlotBackend::new(slot.clone(), world.clone());
+            let service = gam_bus::tracker::TrackerServer::start(session, keys, Arc::new(backend))
+                .await
+                .context("serving the skill's tracker")?;
+            (gam_skills::gam::SkillTracker::Embedded(slot), Some(service))
+        }
+        None => {
+            let name = tracker_service_name(&c.tracker);
+            let client =
+                gam_bus::tracker::TrackerClient::new(session.clone(), keys.clone(), name, TRACKER_REQUEST_TIMEOUT);
+            let tracker = gam_skills::gam::SkillTracker::remote(client, TRACKER_ALIVE_TIMEOUT)
+                .await
+                .with_context(|| format!("the tracker service `{name}` (--tracker {})", c.tracker))?;
+            (tracker, None)
+        }
+    };
     let skill = gam_skills::gam::GamSkill::new(world, grounder, tracker, head, robot, config).await?;
     let server = gam_bus::skill::SkillServer::start(session, keys, "gam", Arc::new(skill)).await?;
     Ok((server, service))
@@ -183,6 +218,56 @@ pub fn skill(args: SkillArgs) -> Result<()> {
         tokio::signal::ctrl_c().await.context("waiting for Ctrl-C")?;
         drop(server);
         drop(service);
+        session.close().await.map_err(|e| anyhow::anyhow!("closing the session: {e}"))?;
+        Ok(())
+    })
+}
+
+#[derive(Debug, clap::Args)]
+pub struct TrackerArgs {
+    #[command(flatten)]
+    pub bus: BusArgs,
+    /// The tracker to serve: `segment`, `lk` or `sim-truth`.
+    #[arg(long, default_value = gam_skills::tracker::DEFAULT_TRACKER)]
+    pub tracker: String,
+    /// The name it is served under (`<ns>/tracker/<name>/...`); the tracker's own name by
+    /// default. A skill uses it with `--tracker zenoh=<name>`.
+    #[arg(long, value_name = "KEYNAME")]
+    pub name: Option<String>,
+    /// A robot URDF for the self-filter instead of the embedded Panda (same joint names).
+    #[arg(long, value_name = "FILE")]
+    pub urdf: Option<PathBuf>,
+}
+
+/// `gam serve tracker`: a built-in tracker on `<ns>/tracker/<name>/{reinit,track,info}`.
+pub fn tracker(args: TrackerArgs) -> Result<()> {
+    use gam_skills::tracker::{by_name, SlotBackend, TrackerSlot};
+    use std::sync::Arc;
+
+    let keys = args.bus.keys()?;
+    let robot = match &args.urdf {
+        Some(path) => RobotModel::from_urdf_file(path, ArmSpec::panda())?,
+        None => RobotModel::panda()?,
+    };
+    let tracker = by_name(&args.tracker)?;
+    let name = args.name.clone().unwrap_or_else(|| tracker.name().to_owned());
+    let mut bus_config = args.bus.config("tcp/127.0.0.1:7450");
+    if bus_config.connect.is_empty() && bus_config.config_file.is_none() {
+        bus_config.connect = vec![format!("tcp/127.0.0.1:{}", bus::DEFAULT_PORT)];
+    }
+    super::runtime()?.block_on(async move {
+        let session = bus::open(&bus_config).await.context("opening the zenoh session")?;
+        let world = gam_bus::world::WorldClient::new(session.clone(), keys.clone(), gam_core::wire::DEFAULT_CAMERA);
+        let slot = TrackerSlot::with_name(tracker, &name);
+        if let Ok(mut s) = slot.lock() {
+            s.set_robot(robot);
+        }
+        let server = gam_bus::tracker::TrackerServer::start(&session, &keys, Arc::new(SlotBackend::new(slot, world)))
+            .await
+            .context("serving the tracker")?;
+        tracing::info!(?server, listen = ?bus_config.listen, connect = ?bus_config.connect, "gam tracker ready; Ctrl-C stops it");
+        tokio::signal::ctrl_c().await.context("waiting for Ctrl-C")?;
+        drop(server);
         session.close().await.map_err(|e| anyhow::anyhow!("closing the session: {e}"))?;
         Ok(())
     })

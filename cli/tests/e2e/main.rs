@@ -16,5 +16,6 @@ mod recording;
 mod remote_grounder;
 mod report_in_browser;
 mod skill_over_zenoh;
+mod tracker_over_zenoh;
 mod vision_without_truth;
 mod world_over_zenoh;

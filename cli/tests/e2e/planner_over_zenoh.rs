@@ -7,10 +7,9 @@
 use std::future::Future;
 use std::path::Path;
 use std::pin::Pin;
-use std::process::Command;
 use std::time::{Duration, Instant};
 
-use crate::support::{free_port, gam_bin, spawn_gam, spawn_skill, spawn_world};
+use crate::support::{free_port, spawn_served, spawn_skill, spawn_world};
 use gam_bus::world::WorldClient;
 use gam_bus::{self as bus, BusConfig, BusError};
 use gam_core::codec;
@@ -192,42 +191,12 @@ async fn a_served_planner_answers_over_two_sessions_and_refuses_bad_requests() {
     eprintln!("in-process planner round trips: {:.1} s", t0.elapsed().as_secs_f64());
 }
 
-fn scenario(name: &str) -> String {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/tasks").join(name).display().to_string()
-}
-
-/// The report without the planner's name (everywhere it appears).
-fn without_planner(mut v: serde_json::Value) -> serde_json::Value {
-    fn strip(v: &mut serde_json::Value) {
-        match v {
-            serde_json::Value::Object(m) => {
-                m.remove("planner");
-                m.values_mut().for_each(strip);
-            }
-            serde_json::Value::Array(a) => a.iter_mut().for_each(strip),
-            _ => {}
-        }
-    }
-    strip(&mut v);
-    v
-}
-
 fn eval(planner: &str, ports: &[u16], out: &Path) -> serde_json::Value {
-    let sc = scenario("restore_layout.toml");
-    let mut args: Vec<String> = ["eval", &sc, "--trials-id", "2", "--trials-ood", "1", "--planner", planner]
-        .iter()
-        .map(|s| s.to_string())
-        .collect();
-    args.extend(["--namespace".into(), "test/planner-e2e".into(), "--external".into()]);
-    for p in ports {
-        args.extend(["--connect".into(), format!("tcp/127.0.0.1:{p}")]);
-    }
-    args.extend(["--out".into(), out.display().to_string()]);
-    let t = Instant::now();
-    let output = Command::new(gam_bin()).args(&args).env("RUST_LOG", "warn").output().unwrap();
-    assert!(output.status.success(), "gam {args:?}: {}", String::from_utf8_lossy(&output.stderr));
-    eprintln!("eval --planner {planner}: {:.1} s", t.elapsed().as_secs_f64());
-    serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap()
+    crate::support::eval_restore_layout("test/planner-e2e", &["--planner", planner], ports, out)
+}
+
+fn without_planner(v: serde_json::Value) -> serde_json::Value {
+    crate::support::without_key(v, "planner")
 }
 
 #[tokio::test(flavor = "multi_thread")]
@@ -236,20 +205,7 @@ async fn eval_with_a_served_oracle_gives_the_oracle_report() {
     let keys = KeySpace::new(ns).unwrap();
     let (_world, wport) = spawn_world(ns);
     let (_skill, sport) = spawn_skill(ns, wport, &[]);
-    let pport = free_port();
-    let (listen, connect) = (format!("tcp/127.0.0.1:{pport}"), format!("tcp/127.0.0.1:{wport}"));
-    let mut served = spawn_gam(&[
-        "serve",
-        "planner",
-        "--planner",
-        "oracle",
-        "--listen",
-        &listen,
-        "--connect",
-        &connect,
-        "--namespace",
-        ns,
-    ]);
+    let (mut served, pport) = spawn_served("planner", "oracle", ns, wport);
     let session = crate::support::connect_to_ports(&[wport, sport, pport]).await;
     bus::wait_alive(&session, &keys.alive("planner/oracle"), Duration::from_secs(90)).await.unwrap();
     drop(session);

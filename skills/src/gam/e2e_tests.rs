@@ -15,19 +15,30 @@ use gam_core::skill_wire::{FrameRef, Outcome, SkillGoal, SkillLimits, SkillResul
 use gam_core::wire::{Appearance, Frame, ObjectKind, Predicate, SceneSpec, Surface, PROTOCOL_VERSION};
 use gam_core::PixelPoint;
 
-use super::{GamConfig, GamSkill, HeadFactory, TrackerSlot};
+use super::{GamConfig, GamSkill, HeadFactory, SkillTracker};
 use crate::grounder::VisionGrounder;
 use crate::head::{ExpertConfig, ExpertHead};
 use crate::perception::test_scenes::*;
+use crate::tracker::{SlotBackend, TrackerSlot};
 use gam_bus::skill::{SkillClient, SkillServer};
+use gam_bus::tracker::{TrackerClient, TrackerServer};
 
 struct Rig {
     world: WorldClient,
     skill: SkillClient,
-    _servers: (gam_sim::server::WorldServer, SkillServer),
+    _servers: (gam_sim::server::WorldServer, SkillServer, Option<TrackerServer>),
 }
 
-async fn rig(ns: &str, tracker: &str) -> Rig {
+/// How the skill reaches its tracker.
+#[derive(Clone, Copy, PartialEq)]
+enum Reach {
+    /// The tracker in the skill's process.
+    Embedded,
+    /// The tracker as a zenoh service the skill sends every frame to.
+    Service,
+}
+
+async fn rig(ns: &str, tracker: &str, reach: Reach) -> Rig {
     let session = bus::open(&BusConfig::default()).await.unwrap();
     let keys = KeySpace::new(ns).unwrap();
     let sim = gam_sim::world::World::new(gam_sim::world::WorldConfig::panda().unwrap());
@@ -38,14 +49,25 @@ async fn rig(ns: &str, tracker: &str) -> Rig {
     let r2 = robot.clone();
     let head: HeadFactory = Box::new(move || Box::new(ExpertHead::new(r2.clone(), ExpertConfig::default())));
     let slot = TrackerSlot::new(crate::tracker::by_name(tracker).unwrap());
+    let (tracker, tracker_server) = match reach {
+        Reach::Embedded => (SkillTracker::Embedded(slot), None),
+        Reach::Service => {
+            // Served as `gam serve tracker` serves it: the slot knows the robot model.
+            slot.lock().unwrap().set_robot(robot.clone());
+            let backend = Arc::new(SlotBackend::new(slot, world.clone()));
+            let server = TrackerServer::start(&session, &keys, backend).await.unwrap();
+            let client = TrackerClient::new(session.clone(), keys.clone(), tracker, Duration::from_secs(10));
+            (SkillTracker::remote(client, Duration::from_secs(10)).await.unwrap(), Some(server))
+        }
+    };
     let skill =
-        GamSkill::new(world.clone(), Arc::new(VisionGrounder::default()), slot, head, robot, GamConfig::default())
+        GamSkill::new(world.clone(), Arc::new(VisionGrounder::default()), tracker, head, robot, GamConfig::default())
             .await
             .unwrap();
     let skill_server = SkillServer::start(&session, &keys, "gam", Arc::new(skill)).await.unwrap();
     let skill = SkillClient::new(session.clone(), keys.clone(), "gam");
     skill.wait_alive(Duration::from_secs(10)).await.unwrap();
-    Rig { world, skill, _servers: (world_server, skill_server) }
+    Rig { world, skill, _servers: (world_server, skill_server, tracker_server) }
 }
 
 fn target(role: &str, frame: &Frame, p: PixelPoint) -> SkillTarget {
@@ -141,10 +163,9 @@ fn ood() -> Appearance {
     }
 }
 
-#[tokio::test(flavor = "multi_thread")]
-async fn vision_skill_sorts_restores_and_clears() {
-    let rig = rig("test/vision_e2e", "segment").await;
-    let cases: Vec<(&str, SceneSpec, &str, Dest, Predicate)> = vec![
+/// The fixed cases: the sorting scene's tasks, in the default look and out of distribution.
+fn fixed_cases() -> Vec<(&'static str, SceneSpec, &'static str, Dest, Predicate)> {
+    vec![
         (
             "red block into the red bowl",
             sorting(Appearance::default()),
@@ -194,8 +215,28 @@ async fn vision_skill_sorts_restores_and_clears() {
             Dest::Table([0.5, -0.02]),
             Predicate::Near { object: "block_green".into(), position_m: [0.5, -0.02], tolerance_m: 0.03 },
         ),
-    ];
-    let mut cases = cases;
+    ]
+}
+
+/// Runs every case on `rig` and fails naming the cases that were not done.
+async fn run_cases(rig: &Rig, cases: &[(&str, SceneSpec, &str, Dest, Predicate)]) {
+    let mut failures = Vec::new();
+    for (name, scene, object, dest, pred) in cases {
+        eprintln!("{name}:");
+        let r = run_goal(rig, scene, object, dest).await;
+        let ok = rig.world.truth(std::slice::from_ref(pred)).await.unwrap().values == vec![true];
+        eprintln!("{name}: {:?} {:?} {} after {} chunks; truth {ok}", r.outcome, r.cause, r.message, r.chunks);
+        if r.outcome != Outcome::Succeeded || !ok {
+            failures.push(*name);
+        }
+    }
+    assert!(failures.is_empty(), "failed: {failures:?}");
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn vision_skill_sorts_restores_and_clears() {
+    let rig = rig("test/vision_e2e", "segment", Reach::Embedded).await;
+    let mut cases = fixed_cases();
     // Random out-of-distribution looks (light, colour temperature, textured tables near the
     // objects' colours) on the same tasks.
     let colours = [RED, GREEN, BLUE, YELLOW, WHITE, GRAY];
@@ -230,17 +271,15 @@ async fn vision_skill_sorts_restores_and_clears() {
             Predicate::Inside { object: "cyl".into(), container: "bin".into() },
         ));
     }
-    let mut failures = Vec::new();
-    for (name, scene, object, dest, pred) in &cases {
-        eprintln!("{name}:");
-        let r = run_goal(&rig, scene, object, dest).await;
-        let ok = rig.world.truth(std::slice::from_ref(pred)).await.unwrap().values == vec![true];
-        eprintln!("{name}: {:?} {:?} {} after {} chunks; truth {ok}", r.outcome, r.cause, r.message, r.chunks);
-        if r.outcome != Outcome::Succeeded || !ok {
-            failures.push(*name);
-        }
-    }
-    assert!(failures.is_empty(), "failed: {failures:?}");
+    run_cases(&rig, &cases).await;
+}
+
+/// The same skill with its tracker as a zenoh service (as `gam serve tracker` serves it):
+/// every frame and joint state goes to the service, the tracks come back.
+#[tokio::test(flavor = "multi_thread")]
+async fn vision_skill_with_the_tracker_as_a_service_does_the_fixed_cases() {
+    let rig = rig("test/vision_e2e_tracker_service", "segment", Reach::Service).await;
+    run_cases(&rig, &fixed_cases()).await;
 }
 
 /// The skill's per-query loop run directly on a `World` (no zenoh), with the instance ids

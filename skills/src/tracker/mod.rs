@@ -12,23 +12,24 @@
 //! tracker with new labelled points (new points need a fresh first step, as in
 //! CoTracker3). A caller that knows the robot's joint state hands the tracker a
 //! [`RobotView`] for the next frame ([`Tracker::set_robot_view`]) so that it leaves the
-//! robot's pixels out.
+//! robot's pixels out. [`service`] serves a tracker over zenoh (embedded in the skill or
+//! in its own process, `gam serve tracker`).
 
 mod lk;
 mod segment;
+pub mod service;
 mod sim_truth;
 #[cfg(test)]
 mod test_frames;
 
 pub use lk::{LkConfig, LkTracker};
 pub use segment::{SegmentConfig, SegmentTracker};
+pub use service::{SlotBackend, TrackStepError, TrackerSlot};
 pub use sim_truth::SimTruthTracker;
 
 use std::sync::Arc;
 
 use gam_core::wire::Frame;
-use gam_core::PixelPoint;
-use serde::{Deserialize, Serialize};
 
 use crate::perception::RobotView;
 
@@ -42,25 +43,14 @@ pub const DEFAULT_TRACKER: &str = SegmentTracker::NAME;
 /// `tracker/<name>/reinit`).
 pub use gam_core::skill_wire::LabelledPoint;
 
-/// A tracked point as of the tracker's latest frame.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct TrackedPoint {
-    /// The label it was given at reinit.
-    pub label: String,
-    /// Where the point is; for a point that is not visible, where it was last seen.
-    pub point: PixelPoint,
-    /// Whether the tracker sees the point on the latest frame. A point that is not
-    /// visible must not be used as if its position were current.
-    pub visible: bool,
-    /// The tracker's residual for the point, always finite. "lk": mean absolute
-    /// gray-level difference (0..255) of the window after alignment, from the latest
-    /// update that measured it (0 at reinit). "sim-truth": pixels between the predicted
-    /// position and the instance pixel used (0 when the prediction lies on the instance).
-    /// "segment": for object points the share of the reference segment not matched,
-    /// percent; for points on the table the depth change there, millimetres (at most
-    /// 1000).
-    pub error: f32,
-}
+/// A tracked point as of the tracker's latest frame (the wire type of
+/// `tracker/<name>/track` replies). Its `error` is always finite. "lk": mean absolute
+/// gray-level difference (0..255) of the window after alignment, from the latest update
+/// that measured it (0 at reinit). "sim-truth": pixels between the predicted position and
+/// the instance pixel used (0 when the prediction lies on the instance). "segment": for
+/// object points the share of the reference segment not matched, percent; for points on
+/// the table the depth change there, millimetres (at most 1000).
+pub use gam_core::skill_wire::TrackedPoint;
 
 /// What went wrong in a tracker.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -187,6 +177,7 @@ fn check_rgb(frame: &Frame) -> Result<(), TrackerError> {
 #[allow(clippy::unwrap_used, clippy::expect_used)]
 mod tests {
     use super::*;
+    use gam_core::PixelPoint;
 
     #[test]
     fn by_name_builds_the_known_trackers() {

@@ -111,6 +111,16 @@ pub fn spawn_skill(namespace: &str, world_port: u16, extra: &[&str]) -> (ChildGu
     (spawn_gam(&args), port)
 }
 
+/// Starts `gam serve <what> --<what> <name>` (a planner, a tracker) listening on a fresh
+/// port, connected to the world on `world_port`; returns the child and its port.
+pub fn spawn_served(what: &str, name: &str, namespace: &str, world_port: u16) -> (ChildGuard, u16) {
+    let port = free_port();
+    let (listen, connect) = (format!("tcp/127.0.0.1:{port}"), format!("tcp/127.0.0.1:{world_port}"));
+    let flag = format!("--{what}");
+    let args = ["serve", what, &flag, name, "--listen", &listen, "--connect", &connect, "--namespace", namespace];
+    (spawn_gam(&args), port)
+}
+
 /// A client session connected to several loopback ports.
 pub async fn connect_to_ports(ports: &[u16]) -> zenoh::Session {
     let cfg =
@@ -128,4 +138,46 @@ pub fn project(frame: &gam_core::wire::Frame, p: [f64; 3]) -> gam_core::PixelPoi
         Some((px, _)) => px,
         None => panic!("{p:?} does not project into the camera"),
     }
+}
+
+/// `gam eval --external` of `restore_layout.toml` (2 ID trials, 1 OOD) in namespace `ns`
+/// against the components on loopback `ports`, with `extra` arguments (`--planner X`,
+/// `--tracker Y`); returns its `report.json`.
+pub fn eval_restore_layout(ns: &str, extra: &[&str], ports: &[u16], out: &std::path::Path) -> serde_json::Value {
+    let sc = format!("{}/../scenarios/tasks/restore_layout.toml", env!("CARGO_MANIFEST_DIR"));
+    let mut args: Vec<String> =
+        ["eval", &sc, "--trials-id", "2", "--trials-ood", "1"].iter().map(|s| s.to_string()).collect();
+    args.extend(extra.iter().map(|s| s.to_string()));
+    args.extend(["--namespace".into(), ns.into(), "--external".into()]);
+    for p in ports {
+        args.extend(["--connect".into(), format!("tcp/127.0.0.1:{p}")]);
+    }
+    args.extend(["--out".into(), out.display().to_string()]);
+    let t = std::time::Instant::now();
+    let output = match Command::new(gam_bin()).args(&args).env("RUST_LOG", "warn").output() {
+        Ok(o) => o,
+        Err(e) => panic!("running {}: {e}", gam_bin().display()),
+    };
+    assert!(output.status.success(), "gam {args:?}: {}", String::from_utf8_lossy(&output.stderr));
+    eprintln!("eval {extra:?}: {:.1} s", t.elapsed().as_secs_f64());
+    match std::fs::read(out.join("report.json")).map(|b| serde_json::from_slice(&b)) {
+        Ok(Ok(v)) => v,
+        other => panic!("reading {}/report.json: {other:?}", out.display()),
+    }
+}
+
+/// `v` without the field `key`, wherever it appears (the fields that name a component).
+pub fn without_key(mut v: serde_json::Value, key: &str) -> serde_json::Value {
+    fn strip(v: &mut serde_json::Value, key: &str) {
+        match v {
+            serde_json::Value::Object(m) => {
+                m.remove(key);
+                m.values_mut().for_each(|v| strip(v, key));
+            }
+            serde_json::Value::Array(a) => a.iter_mut().for_each(|v| strip(v, key)),
+            _ => {}
+        }
+    }
+    strip(&mut v, key);
+    v
 }

@@ -1,0 +1,262 @@
+//! Task meaning, decided once: for each query form, which object or place is the right
+//! target given the world's truth, and which world predicates say that a step is
+//! achieved. The oracle planner, the evaluator's selection judge and its step scoring
+//! all ask this module, so that they cannot disagree.
+//!
+//! "In a container" is transitive: an object rests in a container when the chain of what
+//! it rests on reaches a container (a block on a block in a bowl is in the bowl), which is
+//! what the world's geometric `inside` predicate sees too.
+
+use gam_core::planner_wire::{QueryForm, TargetQuery};
+use gam_core::wire::{ObjectKind, ObjectTruth, Predicate};
+
+use crate::{Step, Success, Trial};
+
+/// Whether `o` rests in a container, directly or on something that does.
+pub fn in_container(all: &[ObjectTruth], o: &ObjectTruth) -> bool {
+    let mut cur = o.resting_on.as_deref();
+    // The chain is at most as long as the scene: a cycle (malformed truth) ends it.
+    for _ in 0..all.len() {
+        let Some(id) = cur else { return false };
+        let Some(s) = all.iter().find(|x| x.id == id) else { return false };
+        if s.kind.is_container() {
+            return true;
+        }
+        cur = s.resting_on.as_deref();
+    }
+    false
+}
+
+/// Whether `o` is still to be done by an `any_remaining` query: not held and not in a
+/// container.
+pub fn is_remaining(all: &[ObjectTruth], o: &ObjectTruth) -> bool {
+    !o.held && !in_container(all, o)
+}
+
+/// The right target of a query, from the truth at the start of the episode and now.
+#[derive(Debug, Clone, PartialEq)]
+pub enum RightTarget<'a> {
+    /// Exactly this object.
+    Object(&'a ObjectTruth),
+    /// Any of these objects (in the query's candidate order).
+    AnyOf(Vec<&'a ObjectTruth>),
+    /// The place an object stood at the start of the episode (base x, y).
+    StartPlace { object: &'a ObjectTruth, xy_m: [f64; 2] },
+    /// A spot of free table (base x, y).
+    FreeSpot { xy_m: [f64; 2] },
+    /// The query does not say (no referent, or an object the scene does not have).
+    Unknown,
+}
+
+fn find<'a>(list: &'a [ObjectTruth], id: Option<&str>) -> Option<&'a ObjectTruth> {
+    id.and_then(|id| list.iter().find(|o| o.id == id))
+}
+
+/// Base x, y of an object's pose.
+pub fn xy_of(o: &ObjectTruth) -> [f64; 2] {
+    [o.pose.translation_m[0], o.pose.translation_m[1]]
+}
+
+/// What `query` asks for, given the truth `start` (at the episode's start) and `now`.
+pub fn right_target<'a>(query: &TargetQuery, start: &'a [ObjectTruth], now: &'a [ObjectTruth]) -> RightTarget<'a> {
+    let referent = query.referent.as_deref();
+    let target = match query.form {
+        QueryForm::Object => find(now, referent).map(RightTarget::Object),
+        QueryForm::CoveringCup => {
+            let cup = find(now, referent).and_then(|b| b.covered_by.as_deref());
+            find(now, cup).map(RightTarget::Object)
+        }
+        QueryForm::AnyRemaining => Some(RightTarget::AnyOf(
+            query.candidates.iter().filter_map(|id| find(now, Some(id))).filter(|o| is_remaining(now, o)).collect(),
+        )),
+        QueryForm::StartPosition => {
+            find(start, referent).map(|o| RightTarget::StartPlace { object: o, xy_m: xy_of(o) })
+        }
+        QueryForm::FreeSpot => query.position_m.map(|xy_m| RightTarget::FreeSpot { xy_m }),
+    };
+    target.unwrap_or(RightTarget::Unknown)
+}
+
+/// The cups that could cover something now: every cup not held.
+pub fn cups(now: &[ObjectTruth]) -> impl Iterator<Item = &ObjectTruth> {
+    now.iter().filter(|o| o.kind == ObjectKind::Cup && !o.held)
+}
+
+/// The world predicates that decide whether a scored step is achieved, and how to read
+/// their values ([`StepCheck::achieved`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepCheck {
+    /// Ask the world these, in order.
+    pub predicates: Vec<Predicate>,
+    /// Ranges of `predicates` of which more than `iteration` must hold ("n of these").
+    count_groups: Vec<(usize, usize)>,
+    /// Where the trial's uncover order starts in `predicates` (one `covered` per block).
+    order_index: usize,
+    /// Where the step's `uncovered` blocks start (one `covered` per block).
+    uncovered_index: usize,
+    /// The step's `uncovered` blocks.
+    uncovered: Vec<String>,
+    /// The trial's uncover order.
+    uncover_order: Vec<String>,
+}
+
+/// A step's achievement, read from the world's answers.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Achieved {
+    Yes,
+    No,
+    /// An `uncovered` step done out of the trial's order (a later block is uncovered).
+    WrongOrder,
+}
+
+impl StepCheck {
+    /// The check of `step` in `trial`; `start` is the truth at the start of the episode
+    /// (for "back where it was"). Errors name an object with no start pose.
+    pub fn new(trial: &Trial, step: &Step, start: &[ObjectTruth]) -> Result<Self, String> {
+        let mut predicates = Vec::new();
+        let mut count_groups = Vec::new();
+        let mut uncovered = Vec::new();
+        for s in &step.success {
+            match s {
+                Success::Inside { object, container } => {
+                    predicates.push(Predicate::Inside { object: object.clone(), container: container.clone() })
+                }
+                Success::NearStart { object, tolerance_m } => {
+                    let o = find(start, Some(object)).ok_or_else(|| format!("no start pose of `{object}`"))?;
+                    predicates.push(Predicate::Near {
+                        object: object.clone(),
+                        position_m: xy_of(o),
+                        tolerance_m: *tolerance_m,
+                    });
+                }
+                Success::Uncovered { block } => uncovered.push(block.clone()),
+                Success::InsideCount { objects, container } => {
+                    let from = predicates.len();
+                    for o in objects {
+                        predicates.push(Predicate::Inside { object: o.clone(), container: container.clone() });
+                    }
+                    count_groups.push((from, predicates.len()));
+                }
+            }
+        }
+        let order_index = predicates.len();
+        for b in &trial.uncover_order {
+            predicates.push(Predicate::Covered { block: b.clone() });
+        }
+        let uncovered_index = predicates.len();
+        for b in &uncovered {
+            predicates.push(Predicate::Covered { block: b.clone() });
+        }
+        Ok(Self {
+            predicates,
+            count_groups,
+            order_index,
+            uncovered_index,
+            uncovered,
+            uncover_order: trial.uncover_order.clone(),
+        })
+    }
+
+    /// Whether scored iteration `iteration` of the step is achieved, given the world's
+    /// `values` for [`StepCheck::predicates`] (missing values count as false).
+    pub fn achieved(&self, values: &[bool], iteration: u32) -> Achieved {
+        let v = |i: usize| values.get(i).copied().unwrap_or(false);
+        let grouped = |i: usize| self.count_groups.iter().any(|(a, b)| (*a..*b).contains(&i));
+        let mut ok = (0..self.order_index).all(|i| grouped(i) || v(i));
+        for (a, b) in &self.count_groups {
+            let n = (*a..*b).filter(|i| v(*i)).count();
+            ok &= n > iteration as usize;
+        }
+        for (k, b) in self.uncovered.iter().enumerate() {
+            if v(self.uncovered_index + k) {
+                ok = false;
+            }
+            // Order rule: no block later in the order may already be uncovered.
+            if let Some(pos) = self.uncover_order.iter().position(|x| x == b) {
+                if (pos + 1..self.uncover_order.len()).any(|j| !v(self.order_index + j)) {
+                    return Achieved::WrongOrder;
+                }
+            }
+        }
+        if ok {
+            Achieved::Yes
+        } else {
+            Achieved::No
+        }
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used)]
+mod tests {
+    use super::*;
+    use gam_core::geometry::{OrientedBox3, Pose};
+
+    fn truth(id: &str, kind: ObjectKind, resting_on: Option<&str>) -> ObjectTruth {
+        ObjectTruth {
+            id: id.into(),
+            kind,
+            instance_id: 10,
+            color_rgb: [0, 0, 0],
+            size_m: [0.04; 3],
+            pose: Pose::identity(),
+            box_base: OrientedBox3 { center_m: [0.0; 3], extents_m: [0.04; 3], rotation_wxyz: [1.0, 0.0, 0.0, 0.0] },
+            resting_on: resting_on.map(Into::into),
+            held: false,
+            covered_by: None,
+        }
+    }
+
+    fn any_remaining(candidates: &[&str]) -> TargetQuery {
+        TargetQuery {
+            role: "object".into(),
+            text: "any block left".into(),
+            form: QueryForm::AnyRemaining,
+            referent: None,
+            candidates: candidates.iter().map(|c| (*c).to_string()).collect(),
+            position_m: None,
+        }
+    }
+
+    /// The disagreement this module ends: a block stacked on a block that is in a bowl is
+    /// in the bowl (the oracle said so, the selection judge did not); it is no longer a
+    /// remaining candidate for either.
+    #[test]
+    fn a_block_on_a_block_in_a_bowl_is_in_the_bowl() {
+        let now = vec![
+            truth("bowl", ObjectKind::Bowl, None),
+            truth("low", ObjectKind::Block, Some("bowl")),
+            truth("top", ObjectKind::Block, Some("low")),
+            truth("free", ObjectKind::Block, None),
+            truth("on_free", ObjectKind::Block, Some("free")),
+        ];
+        assert!(in_container(&now, &now[1]) && in_container(&now, &now[2]));
+        assert!(!in_container(&now, &now[3]) && !in_container(&now, &now[4]));
+        let q = any_remaining(&["low", "top", "free", "on_free"]);
+        match right_target(&q, &[], &now) {
+            RightTarget::AnyOf(objects) => {
+                let ids: Vec<&str> = objects.iter().map(|o| o.id.as_str()).collect();
+                assert_eq!(ids, ["free", "on_free"]);
+            }
+            other => panic!("{other:?}"),
+        }
+    }
+
+    #[test]
+    fn a_cycle_in_the_truth_ends() {
+        let now = vec![truth("a", ObjectKind::Block, Some("b")), truth("b", ObjectKind::Block, Some("a"))];
+        assert!(!in_container(&now, &now[0]));
+    }
+
+    #[test]
+    fn a_held_object_is_not_remaining_and_the_covering_cup_is_the_truths() {
+        let mut now = vec![truth("cup", ObjectKind::Cup, None), truth("b", ObjectKind::Block, None)];
+        now[1].covered_by = Some("cup".into());
+        let q = TargetQuery { form: QueryForm::CoveringCup, referent: Some("b".into()), ..any_remaining(&[]) };
+        assert!(matches!(right_target(&q, &[], &now), RightTarget::Object(o) if o.id == "cup"));
+        now[1].held = true;
+        assert!(!is_remaining(&now, &now[1]));
+        let q = TargetQuery { referent: Some("gone".into()), form: QueryForm::Object, ..any_remaining(&[]) };
+        assert_eq!(right_target(&q, &[], &now), RightTarget::Unknown);
+    }
+}
