@@ -20,8 +20,16 @@ use zenoh::Session;
 /// was cancelled.
 #[derive(Debug, Clone)]
 pub struct GoalContext {
-    feedback: mpsc::UnboundedSender<SkillFeedback>,
+    feedback: FeedbackSink,
     cancel: watch::Receiver<bool>,
+}
+
+/// Where feedback goes: straight back as a reply to the goal's query (the server's
+/// case: no task hop between the skill and the wire), or into a channel.
+#[derive(Debug, Clone)]
+enum FeedbackSink {
+    Query(Query),
+    Channel(mpsc::UnboundedSender<SkillFeedback>),
 }
 
 impl GoalContext {
@@ -29,11 +37,24 @@ impl GoalContext {
     pub fn new() -> (Self, mpsc::UnboundedReceiver<SkillFeedback>, watch::Sender<bool>) {
         let (tx, rx) = mpsc::unbounded_channel();
         let (ctx, crx) = watch::channel(false);
-        (Self { feedback: tx, cancel: crx }, rx, ctx)
+        (Self { feedback: FeedbackSink::Channel(tx), cancel: crx }, rx, ctx)
+    }
+
+    /// A context whose feedback is replied on `query`, and its cancel switch.
+    fn replying_on(query: Query) -> (Self, watch::Sender<bool>) {
+        let (ctx, crx) = watch::channel(false);
+        (Self { feedback: FeedbackSink::Query(query), cancel: crx }, ctx)
     }
 
     pub fn send_feedback(&self, feedback: SkillFeedback) {
-        let _ = self.feedback.send(feedback);
+        match &self.feedback {
+            FeedbackSink::Query(query) => {
+                send_reply(query, &SkillReply::Feedback { v: PROTOCOL_VERSION, feedback });
+            }
+            FeedbackSink::Channel(tx) => {
+                let _ = tx.send(feedback);
+            }
+        }
     }
 
     pub fn is_cancelled(&self) -> bool {
@@ -226,7 +247,7 @@ async fn serve_goal(query: Query, skill: Arc<dyn Skill>, running: Arc<Mutex<Opti
             }
         }
     }
-    let (ctx, mut feedback_rx, cancel_tx) = GoalContext::new();
+    let (ctx, cancel_tx) = GoalContext::replying_on(query.clone());
     let (done_tx, done_rx) = watch::channel(false);
     {
         let Ok(mut guard) = running.lock() else { return };
@@ -239,14 +260,9 @@ async fn serve_goal(query: Query, skill: Arc<dyn Skill>, running: Arc<Mutex<Opti
     let goal_id = goal.goal_id.clone();
     send_reply(&query, &SkillReply::Accepted { v: PROTOCOL_VERSION, goal_id: goal_id.clone() });
     let started = Instant::now();
-    let run = tokio::spawn(async move { skill.run(goal, ctx).await });
-    let forward_query = &query;
-    let forward = async {
-        while let Some(feedback) = feedback_rx.recv().await {
-            send_reply(forward_query, &SkillReply::Feedback { v: PROTOCOL_VERSION, feedback });
-        }
-    };
-    let (result, ()) = tokio::join!(run, forward);
+    // Feedback goes out from the skill's task as it is sent (the context replies on the
+    // query); the result follows once the run, and with it the context, has ended.
+    let result = tokio::spawn(async move { skill.run(goal, ctx).await }).await;
     let result = result.unwrap_or_else(|e| {
         SkillResult::failed(
             &goal_id,

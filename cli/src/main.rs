@@ -5,6 +5,7 @@ use clap::{Parser, Subcommand};
 
 mod bus_args;
 mod commands;
+mod help;
 
 #[derive(Debug, Parser)]
 #[command(name = "gam", version, about = "Run the Grounded Action Model as a long-horizon robot system")]

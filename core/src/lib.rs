@@ -2,10 +2,11 @@
 //!
 //! It owns the shared types and nothing that runs on its own: geometry (pixel points,
 //! 2D boxes, oriented 3D boxes, poses), images (RGB8, metric depth, instance ids), the
-//! pinhole camera model, colour (the named palette, CIELAB, white balance), the robot model (URDF through `urdf-rs` and `k`), the layout of GAM's observation, the wire
-//! messages with their protocol version, the codec that carries them, and the key
-//! expressions of a namespace. It links no transport: zenoh sessions, clients and
-//! servers live in `gam-bus`.
+//! pinhole camera model, colour (the named palette, CIELAB, white balance), the robot
+//! model (URDF through `urdf-rs` and `k`), the layout of GAM's observation, the wire
+//! messages with their protocol version, the codec that carries them, the key
+//! expressions of a namespace, and the plug-in registry every component kind uses. It
+//! links no transport: zenoh sessions, clients and servers live in `gam-bus`.
 
 pub mod camera;
 pub mod codec;
@@ -15,6 +16,7 @@ pub mod image;
 pub mod keys;
 pub mod layout;
 pub mod planner_wire;
+pub mod plugin;
 pub mod robot;
 pub mod skill_wire;
 pub mod wire;

@@ -13,10 +13,12 @@
 //! which predicates achieve a step come from `gam_scenarios::meaning`, which the oracle
 //! planner asks too.
 
-use std::io::{BufRead, Write};
+use std::sync::Arc;
 
+use async_trait::async_trait;
 use gam_bus::world::WorldClient;
 use gam_core::planner_wire::{SelectAnswer, TargetQuery};
+use gam_core::plugin::{Arg, PluginError, Registry};
 use gam_core::wire::{instance_ids, Frame, ObjectTruth, SimEvent};
 use gam_scenarios::meaning::{right_target, Achieved, RightTarget, StepCheck};
 use gam_scenarios::{Step, Trial};
@@ -27,65 +29,134 @@ use crate::episode::StepCause;
 /// selection counts as wrong.
 pub const SELECTION_PLACE_TOLERANCE_M: f64 = 0.03;
 
-/// How steps are scored.
-#[derive(Debug, Clone)]
-pub enum Evaluator {
-    Sim { start: Vec<ObjectTruth> },
-    Operator,
+/// What went wrong evaluating.
+#[derive(Debug, thiserror::Error)]
+pub enum EvaluatorError {
+    /// An `--evaluator` spec the registry cannot build.
+    #[error(transparent)]
+    Spec(#[from] PluginError),
+    /// The world did not answer (truth, event).
+    #[error("{0}")]
+    World(#[from] gam_bus::BusError),
+    /// The operator could not be asked.
+    #[error("{0}")]
+    Operator(String),
+    /// A success rule the truth cannot decide (no start pose of an object).
+    #[error("{0}")]
+    Rule(String),
 }
 
-fn ask(question: &str) -> Result<String, String> {
-    let mut err = std::io::stderr();
-    let _ = write!(err, "{question} ");
-    let _ = err.flush();
-    let mut line = String::new();
-    std::io::stdin().lock().read_line(&mut line).map_err(|e| format!("reading the terminal: {e}"))?;
-    Ok(line.trim().to_lowercase())
-}
-
-impl Evaluator {
-    /// Builds an evaluator by name: `sim` or `operator`.
-    pub fn by_name(name: &str) -> Result<Self, String> {
-        match name {
-            "sim" => Ok(Evaluator::Sim { start: Vec::new() }),
-            "operator" => Ok(Evaluator::Operator),
-            other => Err(format!("unknown evaluator `{other}` (known: sim, operator)")),
-        }
-    }
-
-    pub fn name(&self) -> &'static str {
-        match self {
-            Evaluator::Sim { .. } => "sim",
-            Evaluator::Operator => "operator",
-        }
-    }
+/// Scores steps independently of what the skill reported; built from `--evaluator` by
+/// [`builtin`] (or a registry of the user's).
+#[async_trait]
+pub trait Evaluator: Send + Sync {
+    /// The name it was registered under.
+    fn name(&self) -> &str;
 
     /// Remembers what the start of the episode looked like.
-    pub async fn begin_episode(&mut self, world: &WorldClient) -> Result<(), String> {
-        if let Evaluator::Sim { start } = self {
-            *start = world.truth(&[]).await.map_err(|e| e.to_string())?.objects;
-        }
-        Ok(())
+    async fn begin_episode(&mut self, world: &WorldClient) -> Result<(), EvaluatorError>;
+
+    /// Whether it judges selections (and so wants frames with instance ids).
+    fn judges_selections(&self) -> bool {
+        false
     }
 
-    /// Whether this evaluator judges selections (and so wants frames with instance ids).
-    pub fn judges_selections(&self) -> bool {
-        matches!(self, Evaluator::Sim { .. })
-    }
-
-    /// Judges each selection of `answer` on `frame` (which must carry instance ids)
-    /// against the truth: `Some(reason)` for a selection that names something other than
-    /// the query's target, `None` when it is right or cannot be judged.
-    pub async fn judge_selection(
+    /// Judges each selection of `answer` on `frame` against the truth: `Some(reason)`
+    /// for a selection that names something other than the query's target, `None` when
+    /// it is right or cannot be judged. Evaluators that do not judge return nothing.
+    async fn judge_selection(
         &self,
         world: &WorldClient,
         frame: &Frame,
         queries: &[TargetQuery],
         answer: &SelectAnswer,
-    ) -> Result<Vec<(String, Option<String>)>, String> {
-        let Evaluator::Sim { start } = self else { return Ok(Vec::new()) };
+    ) -> Result<Vec<(String, Option<String>)>, EvaluatorError> {
+        let _ = (world, frame, queries, answer);
+        Ok(Vec::new())
+    }
+
+    /// Carries out a scripted event: the simulator does it, or a person is asked to.
+    async fn perform(&self, world: &WorldClient, event: &SimEvent) -> Result<(), EvaluatorError>;
+
+    /// Whether scored step `iteration` of `step` is completed now, and why not.
+    async fn score(
+        &self,
+        world: &WorldClient,
+        trial: &Trial,
+        step: &Step,
+        iteration: u32,
+    ) -> Result<(bool, Option<StepCause>), EvaluatorError>;
+}
+
+/// A person at the robot: performs scripted events and labels steps. The library never
+/// reads a terminal itself; the CLI hands it one.
+pub trait Operator: Send + Sync {
+    /// Asks `question` and returns the answer, trimmed and lower-cased.
+    fn ask(&self, question: &str) -> Result<String, String>;
+}
+
+/// What an evaluator constructor is given.
+#[derive(Clone)]
+pub struct EvaluatorEnv {
+    /// Who the `operator` evaluator asks.
+    pub operator: Arc<dyn Operator>,
+}
+
+impl std::fmt::Debug for EvaluatorEnv {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("EvaluatorEnv").finish_non_exhaustive()
+    }
+}
+
+/// The evaluators: `sim` and `operator`.
+pub fn builtin() -> Registry<Box<dyn Evaluator>, EvaluatorEnv, EvaluatorError> {
+    let mut r: Registry<Box<dyn Evaluator>, EvaluatorEnv, EvaluatorError> = Registry::new("evaluator");
+    r.register(
+        "sim",
+        Arg::None,
+        "the step's success predicates through the world's sim/truth (the default)",
+        |_, _| Ok(Box::new(SimEvaluator::default()) as Box<dyn Evaluator>),
+    );
+    r.register("operator", Arg::None, "a person labels each step and performs the events (a real robot)", |env, _| {
+        Ok(Box::new(OperatorEvaluator { operator: env.operator.clone() }) as Box<dyn Evaluator>)
+    });
+    r
+}
+
+/// `sim`: the world's truth decides (see the module docs).
+#[derive(Debug, Clone, Default)]
+pub struct SimEvaluator {
+    start: Vec<ObjectTruth>,
+}
+
+#[async_trait]
+impl Evaluator for SimEvaluator {
+    fn name(&self) -> &str {
+        "sim"
+    }
+
+    async fn begin_episode(&mut self, world: &WorldClient) -> Result<(), EvaluatorError> {
+        self.start = world.truth(&[]).await?.objects;
+        Ok(())
+    }
+
+    fn judges_selections(&self) -> bool {
+        true
+    }
+
+    /// Judges each selection of `answer` on `frame` (which must carry instance ids)
+    /// against the truth: `Some(reason)` for a selection that names something other than
+    /// the query's target, `None` when it is right or cannot be judged.
+    async fn judge_selection(
+        &self,
+        world: &WorldClient,
+        frame: &Frame,
+        queries: &[TargetQuery],
+        answer: &SelectAnswer,
+    ) -> Result<Vec<(String, Option<String>)>, EvaluatorError> {
+        let start = &self.start;
         let Some(inst) = frame.instance.as_ref() else { return Ok(Vec::new()) };
-        let now = world.truth(&[]).await.map_err(|e| e.to_string())?.objects;
+        let now = world.truth(&[]).await?.objects;
         let name_of = |id: u16| -> String {
             match id {
                 instance_ids::NOTHING => "nothing".into(),
@@ -135,45 +206,74 @@ impl Evaluator {
         Ok(verdicts)
     }
 
-    /// Carries out a scripted event: the simulator does it, or a person is asked to.
-    pub async fn perform(&self, world: &WorldClient, event: &SimEvent) -> Result<(), String> {
-        match self {
-            Evaluator::Sim { .. } => world.event(event).await.map(|_| ()).map_err(|e| e.to_string()),
-            Evaluator::Operator => {
-                let what = serde_json::to_string(event).unwrap_or_default();
-                let e = event.clone();
-                tokio::task::spawn_blocking(move || {
-                    ask(&format!("Please perform this event, then press Enter: {what}")).map(|_| drop(e))
-                })
-                .await
-                .map_err(|e| e.to_string())?
-            }
-        }
+    async fn perform(&self, world: &WorldClient, event: &SimEvent) -> Result<(), EvaluatorError> {
+        world.event(event).await?;
+        Ok(())
     }
 
-    /// Whether scored step `iteration` of `step` is completed now, and why not.
-    pub async fn score(
+    async fn score(
         &self,
         world: &WorldClient,
         trial: &Trial,
         step: &Step,
         iteration: u32,
-    ) -> Result<(bool, Option<StepCause>), String> {
-        let start = match self {
-            Evaluator::Sim { start } => start,
-            Evaluator::Operator => {
-                let q = format!("Step `{}` (\"{}\"): completed? [y/n]", step.id, step.operation);
-                let answer = tokio::task::spawn_blocking(move || ask(&q)).await.map_err(|e| e.to_string())??;
-                let ok = answer.starts_with('y');
-                return Ok((ok, (!ok).then_some(StepCause::NotAchieved)));
-            }
-        };
-        let check = StepCheck::new(trial, step, start)?;
-        let values = world.truth(&check.predicates).await.map_err(|e| e.to_string())?.values;
+    ) -> Result<(bool, Option<StepCause>), EvaluatorError> {
+        let check = StepCheck::new(trial, step, &self.start).map_err(EvaluatorError::Rule)?;
+        let values = world.truth(&check.predicates).await?.values;
         Ok(match check.achieved(&values, iteration) {
             Achieved::Yes => (true, None),
             Achieved::No => (false, None),
             Achieved::WrongOrder => (false, Some(StepCause::WrongOrder)),
         })
+    }
+}
+
+/// `operator`: a person labels each step and performs the scripted events.
+#[derive(Clone)]
+pub struct OperatorEvaluator {
+    operator: Arc<dyn Operator>,
+}
+
+impl std::fmt::Debug for OperatorEvaluator {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("OperatorEvaluator").finish_non_exhaustive()
+    }
+}
+
+impl OperatorEvaluator {
+    async fn ask(&self, question: String) -> Result<String, EvaluatorError> {
+        let operator = self.operator.clone();
+        tokio::task::spawn_blocking(move || operator.ask(&question))
+            .await
+            .map_err(|e| EvaluatorError::Operator(e.to_string()))?
+            .map_err(EvaluatorError::Operator)
+    }
+}
+
+#[async_trait]
+impl Evaluator for OperatorEvaluator {
+    fn name(&self) -> &str {
+        "operator"
+    }
+
+    async fn begin_episode(&mut self, _world: &WorldClient) -> Result<(), EvaluatorError> {
+        Ok(())
+    }
+
+    async fn perform(&self, _world: &WorldClient, event: &SimEvent) -> Result<(), EvaluatorError> {
+        let what = serde_json::to_string(event).unwrap_or_default();
+        self.ask(format!("Please perform this event, then press Enter: {what}")).await.map(|_| ())
+    }
+
+    async fn score(
+        &self,
+        _world: &WorldClient,
+        _trial: &Trial,
+        step: &Step,
+        _iteration: u32,
+    ) -> Result<(bool, Option<StepCause>), EvaluatorError> {
+        let answer = self.ask(format!("Step `{}` (\"{}\"): completed? [y/n]", step.id, step.operation)).await?;
+        let ok = answer.starts_with('y');
+        Ok((ok, (!ok).then_some(StepCause::NotAchieved)))
     }
 }

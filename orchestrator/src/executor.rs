@@ -32,7 +32,7 @@ pub struct Components {
     /// The tracker the skill uses (its reinit key).
     pub tracker: String,
     pub planner: Box<dyn Planner>,
-    pub evaluator: Evaluator,
+    pub evaluator: Box<dyn Evaluator>,
     /// Names for the episode line.
     pub grounder_name: String,
     /// The robot model, for the observation pose between steps.
@@ -103,7 +103,7 @@ async fn apply_events(
     at: &str,
 ) -> Result<(), EpisodeError> {
     for e in trial.events.iter().filter(|e| &e.when == when) {
-        c.evaluator.perform(&c.world, &e.event).await.map_err(EpisodeError::Evaluator)?;
+        c.evaluator.perform(&c.world, &e.event).await.map_err(|e| EpisodeError::Evaluator(e.to_string()))?;
         memory.record(Entry::Event { event: e.event.clone(), at: at.into() });
     }
     Ok(())
@@ -150,7 +150,7 @@ async fn run_episode_in(
     let with_instance = wants_instance_ids(c);
     let frame = c.world.frame(with_instance).await?;
     memory.add_keyframe("start", None, frame, reset.state.clone());
-    c.evaluator.begin_episode(&c.world).await.map_err(EpisodeError::Evaluator)?;
+    c.evaluator.begin_episode(&c.world).await.map_err(|e| EpisodeError::Evaluator(e.to_string()))?;
     if let Err(e) = c.planner.begin_episode(&gam_planners::EpisodeInfo { id: episode_id.clone() }).await {
         trace.line(&format!("planner: {e}"));
     }
@@ -185,7 +185,11 @@ async fn run_episode_in(
             let id = scored_id(step, k);
             let (completed, cause, attempts) = if planner_said_none {
                 // "Until none": later iterations are scored by the truth alone.
-                let ok = c.evaluator.score(&c.world, trial, step, k).await.map_err(EpisodeError::Evaluator)?;
+                let ok = c
+                    .evaluator
+                    .score(&c.world, trial, step, k)
+                    .await
+                    .map_err(|e| EpisodeError::Evaluator(e.to_string()))?;
                 (ok.0, ok.1.or(Some(StepCause::PlannerNone)), 0)
             } else {
                 let r = run_step(trial, step, &id, k, c, memory, &objects, trace).await?;
@@ -470,8 +474,11 @@ async fn run_step(
             result.cause.map(|c| format!(" ({})", c.as_str())).unwrap_or_default(),
             result.chunks
         ));
-        let (ok, eval_cause) =
-            c.evaluator.score(&c.world, trial, step, iteration).await.map_err(EpisodeError::Evaluator)?;
+        let (ok, eval_cause) = c
+            .evaluator
+            .score(&c.world, trial, step, iteration)
+            .await
+            .map_err(|e| EpisodeError::Evaluator(e.to_string()))?;
         if ok {
             return Ok((true, None, attempts));
         }

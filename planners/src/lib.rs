@@ -27,6 +27,8 @@ pub mod vision;
 
 use std::collections::BTreeMap;
 
+use gam_core::plugin::{Arg, PluginError, Registry as PluginRegistry};
+
 use async_trait::async_trait;
 use gam_bus::world::WorldClient;
 use gam_core::planner_wire::{ObjectDescription, QueryForm, SelectAnswer, Selection, TargetQuery};
@@ -60,8 +62,9 @@ pub struct SelectRequest<'a> {
 pub enum PlannerError {
     #[error("planner `{planner}`: {message}")]
     Failed { planner: String, message: String },
-    #[error("unknown planner `{name}` (known: {known})")]
-    Unknown { name: String, known: String },
+    /// A `--planner` spec the registry cannot build (unknown name, missing argument).
+    #[error(transparent)]
+    Spec(#[from] PluginError),
 }
 
 /// A target selector.
@@ -100,64 +103,33 @@ pub struct PlannerEnv {
     pub world: WorldClient,
 }
 
-type Maker = Box<dyn Fn(&PlannerEnv, Option<&str>) -> Result<Box<dyn Planner>, PlannerError> + Send + Sync>;
+/// Maps `--planner NAME[=ARG]` to planners (the one plug-in pattern,
+/// `gam_core::plugin::Registry`); users add their own with `register`.
+pub type Registry = PluginRegistry<Box<dyn Planner>, PlannerEnv, PlannerError>;
 
-/// Maps `--planner NAME[=ARG]` to planners.
-pub struct Registry {
-    makers: BTreeMap<String, Maker>,
-}
-
-impl std::fmt::Debug for Registry {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Registry").field("planners", &self.makers.keys().collect::<Vec<_>>()).finish()
-    }
-}
-
-impl Default for Registry {
-    /// The built-in planners.
-    fn default() -> Self {
-        let mut r = Self { makers: BTreeMap::new() };
-        r.register("oracle", |env, _| Ok(Box::new(OraclePlanner::new(env.world.clone(), true))));
-        r.register("amnesic", |env, _| Ok(Box::new(OraclePlanner::new(env.world.clone(), false))));
-        r.register("vision", |_, _| Ok(Box::new(vision::VisionPlanner::new())));
-        r.register("molmo2", |_, arg| Ok(Box::new(molmo2::Molmo2Planner::from_arg(arg)?)));
-        r.register("zenoh", |env, arg| Ok(Box::new(remote::ZenohPlanner::from_arg(env, arg)?)));
-        r.register("replay", |_, arg| {
-            let dir = arg.ok_or_else(|| PlannerError::Failed {
-                planner: "replay".into(),
-                message: "give the run directory: --planner replay=DIR".into(),
-            })?;
-            Ok(Box::new(ReplayPlanner::from_run_dir(std::path::Path::new(dir))?))
-        });
-        r
-    }
-}
-
-impl Registry {
-    /// Adds (or replaces) a planner under `name`; the maker gets the text after `=`.
-    pub fn register(
-        &mut self,
-        name: &str,
-        maker: impl Fn(&PlannerEnv, Option<&str>) -> Result<Box<dyn Planner>, PlannerError> + Send + Sync + 'static,
-    ) {
-        self.makers.insert(name.to_owned(), Box::new(maker));
-    }
-
-    pub fn names(&self) -> Vec<String> {
-        self.makers.keys().cloned().collect()
-    }
-
-    /// Builds the planner for `spec` (`oracle`, `molmo2=http://...`).
-    pub fn build(&self, spec: &str, env: &PlannerEnv) -> Result<Box<dyn Planner>, PlannerError> {
-        let (name, arg) = match spec.split_once('=') {
-            Some((n, a)) => (n, Some(a)),
-            None => (spec, None),
-        };
-        match self.makers.get(name) {
-            Some(make) => make(env, arg),
-            None => Err(PlannerError::Unknown { name: name.into(), known: self.names().join(", ") }),
-        }
-    }
+/// The built-in planners.
+pub fn builtin() -> Registry {
+    let mut r = Registry::new("planner");
+    r.register("oracle", Arg::None, "the world's truth, with memory (simulator only)", |env, _| {
+        Ok(Box::new(OraclePlanner::new(env.world.clone(), true)))
+    });
+    r.register("amnesic", Arg::None, "the oracle without memory: memory queries answered from now", |env, _| {
+        Ok(Box::new(OraclePlanner::new(env.world.clone(), false)))
+    });
+    r.register("vision", Arg::None, "pixels and depth only, context frames from memory (the default)", |_, _| {
+        Ok(Box::new(vision::VisionPlanner::new()))
+    });
+    r.register("molmo2", Arg::Required("URL|FILE.toml"), "Molmo2 behind an OpenAI chat-completions API", |_, arg| {
+        Ok(Box::new(molmo2::Molmo2Planner::from_arg(arg)?))
+    });
+    r.register("zenoh", Arg::Required("NAME|KEY"), "a planner served over zenoh (<ns>/planner/NAME)", |env, arg| {
+        Ok(Box::new(remote::ZenohPlanner::from_arg(env, arg)?))
+    });
+    r.register("replay", Arg::Required("DIR"), "the selections recorded in an earlier run directory", |_, arg| {
+        let dir = arg.unwrap_or_default();
+        Ok(Box::new(ReplayPlanner::from_run_dir(std::path::Path::new(dir))?))
+    });
+    r
 }
 
 /// The visible pixel of an instance nearest to its mask's centroid.
@@ -391,13 +363,18 @@ mod tests {
         assert!(visible_point(&f, 12).is_none(), "an instance without pixels has no point");
     }
 
-    #[test]
-    fn unknown_planners_list_the_known_ones() {
-        let r = Registry::default();
+    #[tokio::test(flavor = "multi_thread")]
+    async fn unknown_planners_list_the_known_ones() {
+        let r = builtin();
         assert_eq!(r.names(), vec!["amnesic", "molmo2", "oracle", "replay", "vision", "zenoh"]);
-        assert!(!r.makers.contains_key("nope"));
-        let err = PlannerError::Unknown { name: "nope".into(), known: r.names().join(", ") };
+        assert!(!r.contains("nope"));
+        let session = gam_bus::open(&gam_bus::BusConfig::default()).await.unwrap();
+        let world = WorldClient::new(session, gam_core::KeySpace::new("test/registry").unwrap(), "front");
+        let env = PlannerEnv { world };
+        let err = r.build("nope", &env).err().unwrap();
         assert_eq!(err.to_string(), "unknown planner `nope` (known: amnesic, molmo2, oracle, replay, vision, zenoh)");
+        let err = r.build("replay", &env).err().unwrap();
+        assert_eq!(err.to_string(), "planner `replay` needs an argument: replay=DIR");
     }
 
     #[test]

@@ -29,9 +29,9 @@ use gam_core::Intrinsics;
 use crate::grounder::{Grounder, GroundingInput, Prompt};
 use crate::head::{ActionHead, HeadContext, HeadOutput};
 use crate::observation::{ObservationBuilder, ObservationConfig, ObservationInput};
-use crate::perception::{RobotView, DEFAULT_ROBOT_MARGIN_M};
 use crate::tracker::{LabelledPoint, TrackedPoint, TrackerSlot};
 use gam_bus::skill::{GoalContext, Skill};
+use gam_perception::{RobotView, DEFAULT_ROBOT_MARGIN_M};
 
 #[cfg(test)]
 mod e2e_tests;

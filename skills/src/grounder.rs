@@ -33,7 +33,7 @@ use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
 
 use crate::observation::{FeatureMap, GroundedObject};
-use crate::perception::RobotView;
+use gam_perception::RobotView;
 
 pub use vision::{VisionConfig, VisionGrounder};
 
@@ -63,8 +63,6 @@ pub enum GrounderError {
     NeedsInstanceIds { grounder: String },
     #[error("grounder `{grounder}`: {message}")]
     Backend { grounder: String, message: String },
-    #[error("unknown grounder `{0}` (known: sim-truth, vision, remote=<key>)")]
-    Unknown(String),
 }
 
 /// Everything a grounder is given for one frame.

@@ -7,16 +7,16 @@
 //! absolute joint-position targets. [`gam::GamSkill`] implements `gam_bus::skill::Skill`,
 //! so `gam_bus::skill::SkillServer` serves it over zenoh (goal, feedback, result, cancel).
 //!
-//! [`perception`] holds what the pixel-based components share: the robot self-filter
-//! (its pixels from the joint state), the table plane, a shading-robust colour, region
-//! growing and the oriented box fit used by the `vision` grounder and the `segment`
-//! tracker.
+//! The pixel-based components (the `vision` grounder, the `segment` tracker) build on
+//! `gam-perception`: the robot self-filter (its pixels from the joint state), the table
+//! plane, a shading-robust colour, region growing and the oriented box fit.
+//! [`components`] holds the registries of grounders, heads and trackers.
 
+pub mod components;
 pub mod gam;
 pub mod grounder;
 pub mod head;
 #[cfg(feature = "mmdit")]
 pub mod mmdit_head;
 pub mod observation;
-pub mod perception;
 pub mod tracker;

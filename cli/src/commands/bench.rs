@@ -133,7 +133,7 @@ pub fn skill_rtt(args: SkillRttArgs) -> Result<()> {
         ms.sort_by(f64::total_cmp);
         let at = |q: f64| ms[((ms.len() - 1) as f64 * q).round() as usize];
         println!(
-            "skill goal -> first feedback over loopback TCP (two sessions, echo skill, no world execute), {} goals: p50 {:.3} ms, p99 {:.3} ms (target p50 < 1 ms)",
+            "skill goal -> first feedback over loopback TCP (two sessions, echo skill, no world execute), {} goals: p50 {:.3} ms, p99 {:.3} ms (goal: p50 at most 0.15 ms, under half of benchmarks/ws_echo.py)",
             ms.len(),
             at(0.5),
             at(0.99)
@@ -331,9 +331,9 @@ pub struct GrounderArgs {
 /// with the robot view (self-filter) computed from the joint state.
 #[allow(clippy::print_stdout)]
 pub fn grounder(args: GrounderArgs) -> Result<()> {
+    use gam_perception::{RobotView, DEFAULT_ROBOT_MARGIN_M};
     use gam_planners::vision::VisionPlanner;
     use gam_skills::grounder::{Prompt, VisionGrounder};
-    use gam_skills::perception::{RobotView, DEFAULT_ROBOT_MARGIN_M};
     anyhow::ensure!(args.iterations > 0, "--iterations must be at least 1");
     let mut robot = gam_core::robot::RobotModel::panda()?;
     let mut all = Vec::new();

@@ -11,12 +11,12 @@ use gam_bus::world::WorldClient;
 use gam_bus::{self as bus, BusConfig};
 use gam_core::keys::KeySpace;
 use gam_orchestrator::episode::EpisodeLine;
-use gam_orchestrator::evaluator::Evaluator;
+use gam_orchestrator::evaluator::{EvaluatorEnv, Operator};
 use gam_orchestrator::executor::{run_episode, Components, SinkStarter, Trace};
 use gam_orchestrator::report;
 use gam_orchestrator::run_dir::RunDir;
 use gam_orchestrator::suite::{self, Progress};
-use gam_planners::{PlannerEnv, Registry};
+use gam_planners::PlannerEnv;
 use gam_rerun::{Recorder, RecordingTarget, RECORDING_FILE};
 use gam_scenarios::{Scenario, Variant};
 use gam_sim::server::WorldServer;
@@ -27,13 +27,11 @@ use super::serve::SkillComponents;
 /// Options shared by `run` and `eval`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct RunOptions {
-    /// Planner: `vision` (pixels), `oracle` (simulator truth), `amnesic`, `replay=DIR`,
-    /// `zenoh=NAME|KEY` (a planner served over zenoh, e.g. by `gam serve planner`), or a
-    /// registered name (`NAME=ARG`).
-    #[arg(long, default_value = "vision")]
+    /// Planner, `NAME` or `NAME=ARG` (--help lists them).
+    #[arg(long, default_value = "vision", long_help = crate::help::planners())]
     pub planner: String,
-    /// Evaluator: `sim` (world truth) or `operator` (a person labels each step).
-    #[arg(long, default_value = "sim")]
+    /// Evaluator (--help lists them).
+    #[arg(long, default_value = "sim", long_help = crate::help::evaluators())]
     pub evaluator: String,
     #[command(flatten)]
     pub skill: SkillComponents,
@@ -139,6 +137,22 @@ pub fn load_scenarios(paths: &[PathBuf]) -> Result<Vec<Scenario>> {
     Ok(out)
 }
 
+/// The operator of `--evaluator operator`: a person at this terminal (questions on
+/// stderr, answers from stdin).
+struct TerminalOperator;
+
+impl Operator for TerminalOperator {
+    fn ask(&self, question: &str) -> Result<String, String> {
+        use std::io::{BufRead, Write};
+        let mut err = std::io::stderr();
+        let _ = write!(err, "{question} ");
+        let _ = err.flush();
+        let mut line = String::new();
+        std::io::stdin().lock().read_line(&mut line).map_err(|e| format!("reading the terminal: {e}"))?;
+        Ok(line.trim().to_lowercase())
+    }
+}
+
 struct Hosted {
     _world: Option<WorldServer>,
     _skill: Option<(gam_bus::skill::SkillServer, Option<gam_bus::tracker::TrackerServer>)>,
@@ -184,13 +198,14 @@ async fn components(opts: &RunOptions, record_dir: Option<&Path>) -> Result<(Com
     let world = world.with_camera(info.camera_name());
     let skill = SkillClient::new(session.clone(), keys, "gam");
     skill.wait_alive(std::time::Duration::from_secs(30)).await.context("the skill is not alive")?;
-    let planner = Registry::default().build(&opts.planner, &PlannerEnv { world: world.clone() })?;
-    let evaluator = Evaluator::by_name(&opts.evaluator).map_err(|e| anyhow::anyhow!(e))?;
+    let planner = gam_planners::builtin().build(&opts.planner, &PlannerEnv { world: world.clone() })?;
+    let evaluator = gam_orchestrator::evaluator::builtin()
+        .build(&opts.evaluator, &EvaluatorEnv { operator: std::sync::Arc::new(TerminalOperator) })?;
     Ok((
         Components {
             world,
             skill,
-            tracker: super::serve::tracker_service_name(&opts.skill.tracker).to_owned(),
+            tracker: gam_skills::components::tracker_service_name(&opts.skill.tracker).to_owned(),
             planner,
             evaluator,
             grounder_name: opts.skill.grounder.clone(),

@@ -53,19 +53,15 @@ pub fn world(args: WorldArgs) -> Result<()> {
 /// Which grounder, tracker and head the skill runs, and its noise.
 #[derive(Debug, Clone, clap::Args)]
 pub struct SkillComponents {
-    /// Grounder: `vision` (pixels and depth), `sim-truth` (simulator truth), or
-    /// `remote=<key>` for a WildDet3D-style service.
-    #[arg(long, default_value = "vision")]
+    /// Grounder, `NAME` or `NAME=ARG` (--help lists them).
+    #[arg(long, default_value = "vision", long_help = crate::help::grounders())]
     pub grounder: String,
-    /// Point tracker: `segment` (colour segments, robot self-filtered), `lk` (Lucas-Kanade
-    /// on pixels), `sim-truth`, or `zenoh=NAME` for a tracker service served as
-    /// `<ns>/tracker/NAME/...` (e.g. `gam serve tracker`).
-    #[arg(long, default_value = gam_skills::tracker::DEFAULT_TRACKER)]
+    /// Point tracker; `zenoh=NAME` for a tracker service (--help lists them).
+    #[arg(long, default_value = gam_skills::tracker::DEFAULT_TRACKER, long_help = crate::help::trackers())]
     pub tracker: String,
-    /// Action head: `expert` (scripted, from the grounded observation) or `mmdit=DIR`
-    /// (the MM-DiT network: DIR holds config.json, model.safetensors, stats.json and
-    /// embeddings.json; `gam head init DIR` writes one with random weights).
-    #[arg(long, default_value = "expert")]
+    /// Action head; `mmdit=DIR` for the MM-DiT network (`gam head init DIR` writes one
+    /// with random weights; --help lists them).
+    #[arg(long, default_value = "expert", long_help = crate::help::heads())]
     pub head: String,
     /// Offset added to every grounded 3D box centre, metres `x,y,z` (sim-truth grounder).
     #[arg(long, value_name = "X,Y,Z", value_parser = parse_xyz)]
@@ -91,15 +87,6 @@ fn parse_xyz(s: &str) -> Result<[f64; 3], String> {
 /// that does not serve it answers nothing).
 pub const INFO_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(2);
 
-/// The prefix of `--tracker` that names a tracker service instead of a built-in tracker.
-const TRACKER_SERVICE_PREFIX: &str = "zenoh=";
-
-/// The name the tracker of a `--tracker` value is served under (`<ns>/tracker/<name>/...`):
-/// the built-in tracker's name, or NAME of `zenoh=NAME`.
-pub fn tracker_service_name(spec: &str) -> &str {
-    spec.strip_prefix(TRACKER_SERVICE_PREFIX).unwrap_or(spec)
-}
-
 /// How long the skill waits for a tracker service named by `--tracker zenoh=NAME`.
 const TRACKER_ALIVE_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(30);
 
@@ -114,78 +101,47 @@ pub async fn start_gam_skill(
     c: &SkillComponents,
 ) -> Result<(gam_bus::skill::SkillServer, Option<gam_bus::tracker::TrackerServer>)> {
     use gam_bus::world::WorldClient;
-    use gam_skills::grounder::{Grounder, GroundingNoise, RemoteGrounder, SimTruthGrounder};
-    use gam_skills::head::{ExpertConfig, ExpertHead};
+    use gam_skills::components::{self, GrounderEnv, HeadEnv, TrackerChoice};
+    use gam_skills::grounder::GroundingNoise;
     use std::sync::Arc;
 
     let mut config = gam_skills::gam::GamConfig { n_exec: c.n_exec, ..Default::default() };
     config.observation.seed = c.skill_seed;
-    // A built-in tracker's name fails here, before anything waits.
-    let slot = match c.tracker.strip_prefix(TRACKER_SERVICE_PREFIX) {
-        Some(_) => None,
-        None => Some(gam_skills::tracker::TrackerSlot::new(gam_skills::tracker::by_name(&c.tracker)?)),
-    };
-    // The head before the world: a directory that does not load fails before anything waits.
+    // The tracker spec and the head before the world: a bad one fails before anything waits.
+    let tracker = components::trackers().build(&c.tracker, &())?;
     let robot = RobotModel::panda()?;
-    let head: gam_skills::gam::HeadFactory = match c.head.as_str() {
-        "expert" => {
-            let robot = robot.clone();
-            Box::new(move || Box::new(ExpertHead::new(robot.clone(), ExpertConfig::default())))
-        }
-        other => match other.strip_prefix("mmdit=") {
-            Some(dir) => {
-                let files = Arc::new(
-                    gam_mmdit::HeadFiles::load(std::path::Path::new(dir))
-                        .with_context(|| format!("loading the MM-DiT head from {dir}"))?,
-                );
-                gam_skills::mmdit_head::check_observation(&files, &config.observation)
-                    .map_err(|e| anyhow::anyhow!("the MM-DiT head in {dir} does not fit this skill: {e}"))?;
-                tracing::info!(
-                    dir,
-                    depth = files.model.config().depth,
-                    width = files.model.config().width,
-                    "MM-DiT head loaded"
-                );
-                let robot = robot.clone();
-                Box::new(move || Box::new(gam_skills::mmdit_head::MmditHead::new(files.clone(), robot.clone())))
-            }
-            None => anyhow::bail!("unknown head `{other}` (known: expert, mmdit=DIR)"),
-        },
-    };
+    let head = components::heads()
+        .build(&c.head, &HeadEnv { robot: robot.clone(), observation: config.observation.clone() })?;
     let world = WorldClient::new(session.clone(), keys.clone(), gam_core::wire::DEFAULT_CAMERA);
     world.wait_alive(std::time::Duration::from_secs(30)).await.context("waiting for the world (robot) to be alive")?;
     let info = world.info_or_assumed(INFO_TIMEOUT).await.context("asking the world for robot/info")?;
     let world = world.with_camera(info.camera_name());
     config.camera = info.camera_name().to_owned();
     config.control_period_s = info.control_period_s;
-    let grounder: Arc<dyn Grounder> = match c.grounder.as_str() {
-        gam_skills::grounder::VisionGrounder::NAME => Arc::new(gam_skills::grounder::VisionGrounder::default()),
-        "sim-truth" => Arc::new(SimTruthGrounder::new(
-            world.clone(),
-            GroundingNoise {
-                box_offset_m: c.box_offset_m.unwrap_or([0.0; 3]),
-                box_sigma_m: c.box_sigma_m,
-                depth_sigma_m: 0.0,
-                seed: c.skill_seed,
-            },
-        )),
-        other => match other.strip_prefix("remote=") {
-            Some(key) => Arc::new(RemoteGrounder::new(session.clone(), key, std::time::Duration::from_secs(10))),
-            None => anyhow::bail!("unknown grounder `{other}` (known: vision, sim-truth, remote=<key>)"),
+    let grounder_env = GrounderEnv {
+        session: session.clone(),
+        world: world.clone(),
+        noise: GroundingNoise {
+            box_offset_m: c.box_offset_m.unwrap_or([0.0; 3]),
+            box_sigma_m: c.box_sigma_m,
+            depth_sigma_m: 0.0,
+            seed: c.skill_seed,
         },
+        remote_timeout: std::time::Duration::from_secs(10),
     };
-    let (tracker, service) = match slot {
-        Some(slot) => {
+    let grounder = components::grounders().build(&c.grounder, &grounder_env)?;
+    let (tracker, service) = match tracker {
+        TrackerChoice::Embedded(tracker) => {
+            let slot = gam_skills::tracker::TrackerSlot::new(tracker);
             let backend = gam_skills::tracker::SlotBackend::new(slot.clone(), world.clone());
             let service = gam_bus::tracker::TrackerServer::start(session, keys, Arc::new(backend))
                 .await
                 .context("serving the skill's tracker")?;
             (gam_skills::gam::SkillTracker::Embedded(slot), Some(service))
         }
-        None => {
-            let name = tracker_service_name(&c.tracker);
+        TrackerChoice::Service(name) => {
             let client =
-                gam_bus::tracker::TrackerClient::new(session.clone(), keys.clone(), name, TRACKER_REQUEST_TIMEOUT);
+                gam_bus::tracker::TrackerClient::new(session.clone(), keys.clone(), &name, TRACKER_REQUEST_TIMEOUT);
             let tracker = gam_skills::gam::SkillTracker::remote(client, TRACKER_ALIVE_TIMEOUT)
                 .await
                 .with_context(|| format!("the tracker service `{name}` (--tracker {})", c.tracker))?;
@@ -227,8 +183,8 @@ pub fn skill(args: SkillArgs) -> Result<()> {
 pub struct TrackerArgs {
     #[command(flatten)]
     pub bus: BusArgs,
-    /// The tracker to serve: `segment`, `lk` or `sim-truth`.
-    #[arg(long, default_value = gam_skills::tracker::DEFAULT_TRACKER)]
+    /// The tracker to serve, a built-in one (--help lists them; not `zenoh=`).
+    #[arg(long, default_value = gam_skills::tracker::DEFAULT_TRACKER, long_help = crate::help::trackers())]
     pub tracker: String,
     /// The name it is served under (`<ns>/tracker/<name>/...`); the tracker's own name by
     /// default. A skill uses it with `--tracker zenoh=<name>`.
@@ -241,7 +197,8 @@ pub struct TrackerArgs {
 
 /// `gam serve tracker`: a built-in tracker on `<ns>/tracker/<name>/{reinit,track,info}`.
 pub fn tracker(args: TrackerArgs) -> Result<()> {
-    use gam_skills::tracker::{by_name, SlotBackend, TrackerSlot};
+    use gam_skills::components::TrackerChoice;
+    use gam_skills::tracker::{SlotBackend, TrackerSlot};
     use std::sync::Arc;
 
     let keys = args.bus.keys()?;
@@ -249,7 +206,12 @@ pub fn tracker(args: TrackerArgs) -> Result<()> {
         Some(path) => RobotModel::from_urdf_file(path, ArmSpec::panda())?,
         None => RobotModel::panda()?,
     };
-    let tracker = by_name(&args.tracker)?;
+    let tracker = match gam_skills::components::trackers().build(&args.tracker, &())? {
+        TrackerChoice::Embedded(tracker) => tracker,
+        TrackerChoice::Service(name) => {
+            anyhow::bail!("--tracker zenoh={name} names a tracker service; gam serve tracker serves a built-in one")
+        }
+    };
     let name = args.name.clone().unwrap_or_else(|| tracker.name().to_owned());
     let mut bus_config = args.bus.config("tcp/127.0.0.1:7450");
     if bus_config.connect.is_empty() && bus_config.config_file.is_none() {
@@ -277,9 +239,8 @@ pub fn tracker(args: TrackerArgs) -> Result<()> {
 pub struct PlannerArgs {
     #[command(flatten)]
     pub bus: BusArgs,
-    /// The planner to serve: `oracle`, `amnesic`, `vision`, `replay=DIR`, or a registered
-    /// name (`NAME=ARG`), as `gam eval --planner` takes it.
-    #[arg(long)]
+    /// The planner to serve, as `gam eval --planner` takes it (--help lists them).
+    #[arg(long, long_help = crate::help::planners())]
     pub planner: String,
     /// The name it is served under (`<ns>/planner/<name>/...`); the planner's name (the
     /// part of --planner before `=`) by default.
@@ -291,7 +252,7 @@ pub struct PlannerArgs {
 pub fn planner(args: PlannerArgs) -> Result<()> {
     use gam_bus::world::WorldClient;
     use gam_planners::remote::PlannerServer;
-    use gam_planners::{PlannerEnv, Registry};
+    use gam_planners::PlannerEnv;
 
     let keys = args.bus.keys()?;
     let name = args.name.clone().unwrap_or_else(|| args.planner.split('=').next().unwrap_or_default().to_owned());
@@ -303,7 +264,7 @@ pub fn planner(args: PlannerArgs) -> Result<()> {
         let session = bus::open(&bus_config).await.context("opening the zenoh session")?;
         let world = WorldClient::new(session.clone(), keys, "front");
         let env = PlannerEnv { world: world.clone() };
-        let planner = Registry::default().build(&args.planner, &env)?;
+        let planner = gam_planners::builtin().build(&args.planner, &env)?;
         if planner.needs_instance_ids() {
             // A simulator-only planner asks the world's truth: the world must be there.
             world

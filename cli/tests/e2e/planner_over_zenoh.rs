@@ -18,7 +18,7 @@ use gam_core::planner_wire::{QueryForm, SelectAnswer, Selection, TargetQuery};
 use gam_core::wire::{ErrorCode, Frame, FrameHeader, PROTOCOL_VERSION};
 use gam_core::{DepthImage, InstanceImage, Intrinsics, PixelPoint, Pose, Rgb8Image};
 use gam_planners::remote::{PlannerServer, ZenohPlanner};
-use gam_planners::{ContextFrame, EpisodeInfo, Planner, PlannerEnv, PlannerError, Registry, SelectRequest};
+use gam_planners::{ContextFrame, EpisodeInfo, Planner, PlannerEnv, PlannerError, SelectRequest};
 
 /// Tells what it was given, in `raw`.
 struct Echo {
@@ -125,7 +125,7 @@ async fn a_served_planner_answers_over_two_sessions_and_refuses_bad_requests() {
     bus::wait_alive(&client_session, &alive, Duration::from_secs(20)).await.unwrap();
 
     // Through the registry, as `--planner zenoh=echo` builds it.
-    let mut planner = Registry::default().build("zenoh=echo?timeout_s=5", &client_env).unwrap();
+    let mut planner = gam_planners::builtin().build("zenoh=echo?timeout_s=5", &client_env).unwrap();
     assert_eq!(planner.name(), "zenoh=echo");
     assert!(!planner.needs_instance_ids(), "unknown before the first episode");
     planner.begin_episode(&EpisodeInfo { id: "t_id_007".into() }).await.unwrap();
@@ -185,9 +185,9 @@ async fn a_served_planner_answers_over_two_sessions_and_refuses_bad_requests() {
     // Full keys work too; wildcards do not.
     let full = ZenohPlanner::new(&client_env, "test/planner-unit/planner/echo/select").unwrap();
     assert_eq!(full.prefix(), "test/planner-unit/planner/echo");
-    assert!(Registry::default().build("zenoh=a/*", &client_env).is_err());
-    assert!(Registry::default().build("zenoh=echo?nope=1", &client_env).is_err());
-    assert!(Registry::default().build("zenoh", &client_env).is_err());
+    assert!(gam_planners::builtin().build("zenoh=a/*", &client_env).is_err());
+    assert!(gam_planners::builtin().build("zenoh=echo?nope=1", &client_env).is_err());
+    assert!(gam_planners::builtin().build("zenoh", &client_env).is_err());
     eprintln!("in-process planner round trips: {:.1} s", t0.elapsed().as_secs_f64());
 }
 

@@ -5,7 +5,7 @@
 use crate::support::{connect_to_ports, free_port, spawn_gam};
 use gam_bus::world::WorldClient;
 use gam_core::KeySpace;
-use gam_planners::{ContextFrame, PlannerEnv, Registry, SelectRequest};
+use gam_planners::{ContextFrame, PlannerEnv, SelectRequest};
 use gam_scenarios::{EventTime, Variant};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -27,7 +27,7 @@ async fn vision_selections_do_not_depend_on_the_truth_queryable() {
     assert!(short.truth(&[]).await.is_err(), "a --no-truth world must not answer sim/truth");
     assert!(worlds[0].truth(&[]).await.is_ok());
 
-    let registry = Registry::default();
+    let registry = gam_planners::builtin();
     let mut compared = 0;
     for scenario in gam_scenarios::builtin().unwrap() {
         for variant in [Variant::Id, Variant::Ood] {

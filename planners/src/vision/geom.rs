@@ -24,30 +24,9 @@ fn cross(a: Xy, b: Xy, c: Xy) -> f64 {
 const COLLINEAR_M2: f64 = 1e-14;
 
 /// The convex hull, counter-clockwise, without repeated or collinear points (Andrew's
-/// monotone chain).
+/// monotone chain, `gam_perception::convex_hull` with this module's collinearity bound).
 pub fn convex_hull(points: &[Xy]) -> Vec<Xy> {
-    let mut p: Vec<Xy> = points.iter().copied().filter(|q| q[0].is_finite() && q[1].is_finite()).collect();
-    p.sort_by(|a, b| a[0].total_cmp(&b[0]).then(a[1].total_cmp(&b[1])));
-    p.dedup();
-    if p.len() < 3 {
-        return p;
-    }
-    let mut hull: Vec<Xy> = Vec::with_capacity(2 * p.len());
-    for &q in &p {
-        while hull.len() >= 2 && cross(hull[hull.len() - 2], hull[hull.len() - 1], q) <= COLLINEAR_M2 {
-            hull.pop();
-        }
-        hull.push(q);
-    }
-    let lower = hull.len() + 1;
-    for &q in p.iter().rev().skip(1) {
-        while hull.len() >= lower && cross(hull[hull.len() - 2], hull[hull.len() - 1], q) <= COLLINEAR_M2 {
-            hull.pop();
-        }
-        hull.push(q);
-    }
-    hull.pop();
-    hull
+    gam_perception::convex_hull(points, COLLINEAR_M2)
 }
 
 /// The area of a simple polygon (shoelace), positive for counter-clockwise order.
@@ -97,48 +76,19 @@ impl Rect {
 }
 
 /// The minimum-area enclosing rectangle of a convex hull (rotating calipers over the
-/// hull's edge directions); `None` for an empty hull.
+/// hull's edge directions, `gam_perception::min_area_caliper`), its long side as the
+/// length; `None` for an empty hull.
 pub fn min_area_rect(hull: &[Xy]) -> Option<Rect> {
-    match hull.len() {
-        0 => return None,
-        1 => return Some(Rect { centre_m: hull[0], length_m: 0.0, width_m: 0.0, yaw_rad: 0.0 }),
-        _ => {}
+    let r = gam_perception::min_area_caliper(hull, 1e-12)?;
+    let ([du, dv], [c, s]) = (r.extents, r.dir);
+    let (length, width, mut yaw) = if du >= dv { (du, dv, s.atan2(c)) } else { (dv, du, c.atan2(-s)) };
+    // Fold the axis direction into (-pi/2, pi/2].
+    if yaw <= -std::f64::consts::FRAC_PI_2 {
+        yaw += std::f64::consts::PI;
+    } else if yaw > std::f64::consts::FRAC_PI_2 {
+        yaw -= std::f64::consts::PI;
     }
-    let n = hull.len();
-    let mut best: Option<(f64, Rect)> = None;
-    for i in 0..n {
-        let (a, b) = (hull[i], hull[(i + 1) % n]);
-        let (ex, ey) = (b[0] - a[0], b[1] - a[1]);
-        let len = ex.hypot(ey);
-        if len < 1e-12 {
-            continue;
-        }
-        let (c, s) = (ex / len, ey / len);
-        let (mut u0, mut u1, mut v0, mut v1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
-        for p in hull {
-            let u = c * p[0] + s * p[1];
-            let v = -s * p[0] + c * p[1];
-            u0 = u0.min(u);
-            u1 = u1.max(u);
-            v0 = v0.min(v);
-            v1 = v1.max(v);
-        }
-        let area = (u1 - u0) * (v1 - v0);
-        if best.as_ref().is_none_or(|(b, _)| area < *b - 1e-12) {
-            let (uc, vc) = (0.5 * (u0 + u1), 0.5 * (v0 + v1));
-            let centre = [c * uc - s * vc, s * uc + c * vc];
-            let (du, dv) = (u1 - u0, v1 - v0);
-            let (length, width, mut yaw) = if du >= dv { (du, dv, s.atan2(c)) } else { (dv, du, c.atan2(-s)) };
-            // Fold the axis direction into (-pi/2, pi/2].
-            if yaw <= -std::f64::consts::FRAC_PI_2 {
-                yaw += std::f64::consts::PI;
-            } else if yaw > std::f64::consts::FRAC_PI_2 {
-                yaw -= std::f64::consts::PI;
-            }
-            best = Some((area, Rect { centre_m: centre, length_m: length, width_m: width, yaw_rad: yaw }));
-        }
-    }
-    best.map(|(_, r)| r)
+    Some(Rect { centre_m: r.center, length_m: length, width_m: width, yaw_rad: yaw })
 }
 
 /// Distance from `p` to a convex polygon (counter-clockwise); 0 inside.

@@ -18,10 +18,10 @@ use gam_core::PixelPoint;
 use super::{GamConfig, GamSkill, HeadFactory, SkillTracker};
 use crate::grounder::VisionGrounder;
 use crate::head::{ExpertConfig, ExpertHead};
-use crate::perception::test_scenes::*;
 use crate::tracker::{SlotBackend, TrackerSlot};
 use gam_bus::skill::{SkillClient, SkillServer};
 use gam_bus::tracker::{TrackerClient, TrackerServer};
+use gam_perception::test_scenes::*;
 
 struct Rig {
     world: WorldClient,
@@ -288,8 +288,8 @@ fn local_loop(scene: &SceneSpec, object: &str, dest: &Dest) -> (Option<crate::he
     use crate::grounder::{Grounder as _, Prompt};
     use crate::head::{ActionHead, HeadContext, HeadOutput};
     use crate::observation::{ObservationBuilder, ObservationConfig, ObservationInput};
-    use crate::perception::{RobotView, DEFAULT_ROBOT_MARGIN_M};
     use crate::tracker::{LabelledPoint, Tracker};
+    use gam_perception::{RobotView, DEFAULT_ROBOT_MARGIN_M};
     let mut w = world(scene);
     let f0 = w.render_now();
     let oid = truth(&w, object).instance_id;

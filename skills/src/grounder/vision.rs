@@ -5,21 +5,21 @@
 //! Per frame: the white balance (shades of gray) and the table plane (the lowest large
 //! horizontal surface, least squares on its inliers; not assumed at z = 0) are estimated
 //! from the frame; the robot's own pixels come from its joint state
-//! ([`crate::perception::robot`]). Per prompt:
+//! ([`gam_perception::robot`]). Per prompt:
 //! 1. Seeds: the prompt points (or the centre of its 2D box). A seed on the robot or on
 //!    invalid depth is dropped. A seed on the table plane makes a `destination` prompt a
 //!    place on the table: a flat 5 cm x 5 cm spot at the back-projected point (as the
 //!    sim-truth grounder does). Otherwise a seed may snap to an object pixel within
 //!    [`VisionConfig::seed_snap_px`] (within the box, for box prompts).
-//! 2. Segment: region growing ([`crate::perception::grow`]) from the seeds with the
-//!    seeds' colour ([`crate::perception::ShadedColor`]: robust to shading, light colour
+//! 2. Segment: region growing ([`gam_perception::grow`]) from the seeds with the
+//!    seeds' colour ([`gam_perception::ShadedColor`]: robust to shading, light colour
 //!    and saturation), colour and depth continuity, table and robot pixels left out,
 //!    bounded in radius and size. While the gripper holds something, a segment seeded
 //!    next to the TCP (the held object) stays within [`VisionConfig::held_radius_m`] of
 //!    it, and any other leaves that sphere out, so that a destination never swallows the
 //!    carried object and the carried object never swallows the destination.
 //! 3. Boxes: the 2D box around the segment; the 3D box from the segment's points
-//!    ([`crate::perception::fit_box`]): MAD outliers out, minimum-area rectangle of the
+//!    ([`gam_perception::fit_box`]): MAD outliers out, minimum-area rectangle of the
 //!    footprint, from the local table height (when the object meets the table, or
 //!    something in front hides its lower part) or the lowest visible point (an object in
 //!    the air) to the visible top. Score: `n / (n + 100)` for `n` segment pixels.
@@ -41,8 +41,8 @@ use gam_core::wire::Frame;
 
 use super::{pixel_features, Grounder, GrounderError, Grounding, GroundingInput, Prompt};
 use crate::observation::GroundedObject;
-use crate::perception::segment::{median, FrameView, GrowParams, PixelInfo, Scratch, ShadedColor};
-use crate::perception::{fit_box, grow, FitParams, RobotView, Support};
+use gam_perception::segment::{median, FrameView, GrowParams, PixelInfo, Scratch, ShadedColor};
+use gam_perception::{fit_box, grow, FitParams, RobotView, Support};
 
 /// Settings of the [`VisionGrounder`].
 #[derive(Debug, Clone, PartialEq)]
@@ -164,7 +164,7 @@ impl VisionGrounder {
     /// seen in part, and the box of the part is biased towards the camera. While the
     /// object is not in the hand and what is seen still lies in the role's last box seen
     /// whole, that box stands; a box seen whole becomes the role's last box.
-    fn remember(&self, role: &str, b: &mut OrientedBox3, seg: &crate::perception::Segment, held: bool) {
+    fn remember(&self, role: &str, b: &mut OrientedBox3, seg: &gam_perception::Segment, held: bool) {
         let cfg = &self.config;
         let Ok(mut memory) = self.memory.lock() else { return };
         let slot = memory.iter().position(|(r, _)| r == role);
@@ -406,8 +406,8 @@ impl Grounder for VisionGrounder {
 #[allow(clippy::unwrap_used, clippy::expect_used)]
 pub(crate) mod tests {
     use super::*;
-    use crate::perception::test_scenes::*;
     use gam_core::wire::{Appearance, ObjectKind};
+    use gam_perception::test_scenes::*;
 
     fn prompt(role: &str, points: Vec<PixelPoint>) -> Prompt {
         Prompt { role: role.into(), label: role.into(), points, box_2d: None }

@@ -31,7 +31,7 @@ use std::sync::Arc;
 
 use gam_core::wire::Frame;
 
-use crate::perception::RobotView;
+use gam_perception::RobotView;
 
 /// The names [`by_name`] knows; the first is the default.
 pub const KNOWN_TRACKERS: [&str; 3] = [SegmentTracker::NAME, LkTracker::NAME, SimTruthTracker::NAME];

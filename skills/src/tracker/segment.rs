@@ -1,6 +1,6 @@
 //! The "segment" tracker: it follows the object under each point as a segment (colour,
 //! depth, table plane and robot pixels, with the grounder's region growing,
-//! [`crate::perception::grow`]), so that it keeps an object while the gripper carries it
+//! [`gam_perception::grow`]), so that it keeps an object while the gripper carries it
 //! and the fingers cover part of it, and it says honestly when the object is gone.
 //!
 //! Reinit. The tracker keeps the frame's white balance and table plane. Each point is
@@ -47,8 +47,8 @@ use serde::{Deserialize, Serialize};
 
 use super::{check_points_inside, check_rgb, LabelledPoint, TrackedPoint, Tracker, TrackerError};
 use crate::grounder::vision::seed_color;
-use crate::perception::segment::{matches, ColorSpace, FrameView, GrowParams, Scratch, ShadedColor, TablePlane};
-use crate::perception::{grow, RobotView};
+use gam_perception::segment::{matches, ColorSpace, FrameView, GrowParams, Scratch, ShadedColor, TablePlane};
+use gam_perception::{grow, RobotView};
 
 /// Settings of the [`SegmentTracker`].
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -277,7 +277,7 @@ impl SegmentTracker {
         let n = seg.len() as f32;
         let mean = seg.points.iter().fold([0f32; 3], |s, q| [s[0] + q[0] / n, s[1] + q[1] / n, s[2] + q[2] / n]);
         let mut radii: Vec<f32> = seg.points.iter().map(|q| (q[0] - mean[0]).hypot(q[1] - mean[1])).collect();
-        let radius_m = crate::perception::segment::percentile(&mut radii, 0.95).max(0.01);
+        let radius_m = gam_perception::segment::percentile(&mut radii, 0.95).max(0.01);
         let radius_px = seg
             .pixels
             .iter()
@@ -522,9 +522,9 @@ impl Tracker for SegmentTracker {
 #[allow(clippy::unwrap_used, clippy::expect_used)]
 mod tests {
     use super::*;
-    use crate::perception::test_scenes::*;
     use gam_core::wire::instance_ids::TABLE;
     use gam_core::wire::{Appearance, ObjectKind};
+    use gam_perception::test_scenes::*;
 
     /// Runs `chunks` on `w`, updating `tracker` with the robot view after each; calls
     /// `check(k, frame, tracks)`.

@@ -14,7 +14,7 @@ use gam_core::skill_wire::{TrackReinit, TrackReply, TrackRequest, TrackerAck, Tr
 use gam_core::wire::{ErrorCode, ErrorReply, Frame, RobotState, PROTOCOL_VERSION};
 
 use super::{LabelledPoint, TrackedPoint, Tracker, TrackerError};
-use crate::perception::{RobotView, DEFAULT_ROBOT_MARGIN_M};
+use gam_perception::{RobotView, DEFAULT_ROBOT_MARGIN_M};
 
 /// A tracking step that failed, and in which part.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -228,8 +228,8 @@ mod tests {
     use gam_core::keys::KeySpace;
 
     use super::*;
-    use crate::perception::test_scenes::*;
     use crate::tracker::by_name;
+    use gam_perception::test_scenes::*;
 
     /// Every known tracker served over zenoh gives, frame by frame, the tracks the same
     /// tracker gives in-process, through a reinit on the first frame, a pick and place

@@ -46,8 +46,11 @@ pub struct Rect {
     pub angle_rad: f64,
 }
 
-/// Convex hull (Andrew's monotone chain), counter-clockwise, without repeats.
-pub fn convex_hull(points: &[[f64; 2]]) -> Vec<[f64; 2]> {
+/// Convex hull (Andrew's monotone chain), counter-clockwise, without repeats; a point
+/// whose turn (cross product, square units) is at most `collinear` is left out (0: only
+/// exactly collinear and reflex points; a small positive value also drops near-collinear
+/// ones). Non-finite points are ignored.
+pub fn convex_hull(points: &[[f64; 2]], collinear: f64) -> Vec<[f64; 2]> {
     let mut pts: Vec<[f64; 2]> = points.iter().copied().filter(|p| p[0].is_finite() && p[1].is_finite()).collect();
     pts.sort_by(|a, b| a[0].total_cmp(&b[0]).then(a[1].total_cmp(&b[1])));
     pts.dedup();
@@ -57,14 +60,14 @@ pub fn convex_hull(points: &[[f64; 2]]) -> Vec<[f64; 2]> {
     let cross = |o: [f64; 2], a: [f64; 2], b: [f64; 2]| (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0]);
     let mut hull: Vec<[f64; 2]> = Vec::with_capacity(2 * pts.len());
     for &p in &pts {
-        while hull.len() >= 2 && cross(hull[hull.len() - 2], hull[hull.len() - 1], p) <= 0.0 {
+        while hull.len() >= 2 && cross(hull[hull.len() - 2], hull[hull.len() - 1], p) <= collinear {
             hull.pop();
         }
         hull.push(p);
     }
     let lower = hull.len() + 1;
     for &p in pts.iter().rev().skip(1) {
-        while hull.len() >= lower && cross(hull[hull.len() - 2], hull[hull.len() - 1], p) <= 0.0 {
+        while hull.len() >= lower && cross(hull[hull.len() - 2], hull[hull.len() - 1], p) <= collinear {
             hull.pop();
         }
         hull.push(p);
@@ -73,16 +76,25 @@ pub fn convex_hull(points: &[[f64; 2]]) -> Vec<[f64; 2]> {
     hull
 }
 
-/// The minimum-area rectangle around `points` (one side on a hull edge: rotating
-/// calipers, checked edge by edge), `None` for no points.
-pub fn min_area_rect(points: &[[f64; 2]]) -> Option<Rect> {
-    let hull = convex_hull(points);
+/// A rectangle found by rotating calipers: its centre, its extents along and across the
+/// hull edge it lies on, and that edge's unit direction (`[1, 0]` for a single point).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CaliperRect {
+    pub center: [f64; 2],
+    pub extents: [f64; 2],
+    pub dir: [f64; 2],
+}
+
+/// The minimum-area rectangle around a convex hull (one side on a hull edge, checked
+/// edge by edge); a later edge wins only if its area is smaller by more than `tie`.
+/// `None` for an empty hull.
+pub fn min_area_caliper(hull: &[[f64; 2]], tie: f64) -> Option<CaliperRect> {
     match hull.len() {
         0 => return None,
-        1 => return Some(Rect { center: hull[0], size: [0.0, 0.0], angle_rad: 0.0 }),
+        1 => return Some(CaliperRect { center: hull[0], extents: [0.0, 0.0], dir: [1.0, 0.0] }),
         _ => {}
     }
-    let mut best: Option<(f64, Rect)> = None;
+    let mut best: Option<(f64, CaliperRect)> = None;
     for k in 0..hull.len() {
         let (p, q) = (hull[k], hull[(k + 1) % hull.len()]);
         let (dx, dy) = (q[0] - p[0], q[1] - p[1]);
@@ -92,7 +104,7 @@ pub fn min_area_rect(points: &[[f64; 2]]) -> Option<Rect> {
         }
         let (ux, uy) = (dx / len, dy / len);
         let (mut u0, mut u1, mut v0, mut v1) = (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
-        for h in &hull {
+        for h in hull {
             let u = h[0] * ux + h[1] * uy;
             let v = -h[0] * uy + h[1] * ux;
             u0 = u0.min(u);
@@ -101,17 +113,24 @@ pub fn min_area_rect(points: &[[f64; 2]]) -> Option<Rect> {
             v1 = v1.max(v);
         }
         let area = (u1 - u0) * (v1 - v0);
-        if best.as_ref().is_none_or(|b| area < b.0 - 1e-15) {
+        if best.as_ref().is_none_or(|b| area < b.0 - tie) {
             let (cu, cv) = (0.5 * (u0 + u1), 0.5 * (v0 + v1));
-            let rect = Rect {
+            let rect = CaliperRect {
                 center: [cu * ux - cv * uy, cu * uy + cv * ux],
-                size: [u1 - u0, v1 - v0],
-                angle_rad: uy.atan2(ux),
+                extents: [u1 - u0, v1 - v0],
+                dir: [ux, uy],
             };
             best = Some((area, rect));
         }
     }
     best.map(|b| b.1)
+}
+
+/// The minimum-area rectangle around `points` (rotating calipers on their hull), `None`
+/// for no points.
+pub fn min_area_rect(points: &[[f64; 2]]) -> Option<Rect> {
+    let r = min_area_caliper(&convex_hull(points, 0.0), 1e-15)?;
+    Some(Rect { center: r.center, size: r.extents, angle_rad: r.dir[1].atan2(r.dir[0]) })
 }
 
 /// Folds a rectangle's angle into (-pi/4, pi/4], swapping its sides for quarter turns.
@@ -218,7 +237,7 @@ mod tests {
         assert!((r.angle_rad - a).abs() < 1e-9, "{r:?}");
         assert!((r.size[0] - 0.1).abs() < 1e-9 && (r.size[1] - 0.05).abs() < 1e-9, "{r:?}");
         assert!(min_area_rect(&[]).is_none());
-        assert_eq!(convex_hull(&[[0.0, 0.0], [1.0, 0.0], [0.5, 0.0]]).len(), 2);
+        assert_eq!(convex_hull(&[[0.0, 0.0], [1.0, 0.0], [0.5, 0.0]], 0.0).len(), 2);
     }
 
     #[test]

@@ -1,6 +1,6 @@
-//! Perception from pixels and depth alone, shared by the vision grounder
-//! ([`crate::grounder::VisionGrounder`]) and the segment tracker
-//! ([`crate::tracker::SegmentTracker`]); neither reads the frame's instance ids.
+//! gam-perception: RGB-D perception from pixels and depth alone, shared by the skill's
+//! vision grounder and segment tracker and by the vision planner; none of it reads a
+//! frame's instance ids.
 //!
 //! - [`robot`]: robot self-filtering. [`robot_mask`] / [`RobotView::compute`] pose the
 //!   robot's URDF primitives at the joint state, inflate them by a margin (about two
@@ -22,9 +22,9 @@
 pub mod fit;
 pub mod robot;
 pub mod segment;
-#[cfg(test)]
-pub(crate) mod test_scenes;
+#[cfg(any(test, feature = "test-scenes"))]
+pub mod test_scenes;
 
-pub use fit::{fit_box, FitParams, Support};
+pub use fit::{convex_hull, fit_box, min_area_caliper, CaliperRect, FitParams, Support};
 pub use robot::{robot_mask, RobotMask, RobotView, DEFAULT_ROBOT_MARGIN_M};
 pub use segment::{grow, ColorSpace, FrameView, GrowParams, Scratch, Segment, ShadedColor, TablePlane};

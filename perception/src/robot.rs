@@ -269,7 +269,7 @@ fn hit(shape: &Shape, o: &Vector3<f64>, d: &Vector3<f64>, he: &[f64; 3]) -> Opti
 #[cfg(test)]
 #[allow(clippy::unwrap_used, clippy::expect_used)]
 mod tests {
-    use crate::perception::test_scenes::*;
+    use crate::test_scenes::*;
     use gam_core::wire::instance_ids::{FIRST_OBJECT, ROBOT};
     use gam_core::wire::Appearance;
 
