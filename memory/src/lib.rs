@@ -55,16 +55,20 @@
 
 #![warn(missing_docs)]
 
+mod entry;
 mod persist;
 
 use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
 
-use gam_core::skill_wire::{LabelledPoint, SkillFeedback, SkillGoal, SkillResult};
-use gam_core::wire::{Frame, RobotState, SimEvent};
+use gam_core::wire::{Frame, RobotState};
 
-pub use persist::{depth_from_mm, depth_to_mm, sanitize_label, EPISODE_FILE, FORMAT_VERSION, KEYFRAMES_DIR};
+pub use entry::{ContextRef, Entry, PlannerRequestRecord, RecordedEntry};
+pub use persist::{
+    depth_from_mm, depth_to_mm, sanitize_label, EpisodeRecord, KeyframeInfo, EPISODE_FILE, FORMAT_VERSION,
+    KEYFRAMES_DIR,
+};
 
 /// The smallest effective keyframe budget: the first keyframe plus the [`NEWEST_KEPT`] newest.
 pub const MIN_KEYFRAME_BUDGET: usize = 1 + NEWEST_KEPT;
@@ -157,153 +161,6 @@ pub struct Keyframe {
     pub state: RobotState,
     /// The robot (simulated) time of the keyframe: `state.stamp_s`.
     pub stamp_s: f64,
-}
-
-/// One text record of an episode; serialized as tagged JSON, `{"type": "...", ...}`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(tag = "type", rename_all = "snake_case", deny_unknown_fields)]
-pub enum Entry {
-    /// A keyframe was added (the image is in the PNG files, not here).
-    Keyframe {
-        /// The keyframe's index.
-        keyframe: usize,
-        /// Its label.
-        label: String,
-        /// Its step, if any.
-        step: Option<String>,
-    },
-    /// What the planner was asked for a step; images appear only as keyframe
-    /// indices or labels. Kept as JSON so the planner crate can evolve.
-    PlannerRequest {
-        /// The step.
-        step: String,
-        /// The request, as the planner crate serializes it.
-        request: serde_json::Value,
-    },
-    /// What the planner answered, raw text included, as it gave it.
-    PlannerAnswer {
-        /// The step.
-        step: String,
-        /// The answer, as the planner crate serializes it.
-        answer: serde_json::Value,
-        /// How long the planner took, milliseconds.
-        latency_ms: f64,
-    },
-    /// One request of a planner to a model and its answer (a Molmo2 chat completion):
-    /// the prompt, the images described (never their bytes), every attempt with its
-    /// latency, the raw answer and what was read from it. Kept as JSON so the planner
-    /// crate can evolve.
-    PlannerExchange {
-        /// The step.
-        step: String,
-        /// The exchange, as the planner crate serializes it.
-        exchange: serde_json::Value,
-        /// From the request to the answer (or the last failure), retries included, ms;
-        /// `None` when the planner did not say.
-        latency_ms: Option<f64>,
-    },
-    /// A tracker was reinitialized with labelled points.
-    TrackerReinit {
-        /// The step.
-        step: String,
-        /// The tracker's name.
-        tracker: String,
-        /// The points, in pixels of the frame `frame_seq`.
-        points: Vec<LabelledPoint>,
-        /// The frame the points were placed on.
-        frame_seq: u64,
-    },
-    /// A goal sent to the skill.
-    SkillGoal {
-        /// The step.
-        step: String,
-        /// The goal.
-        goal: SkillGoal,
-    },
-    /// A feedback message of the skill (dropped when [`MemoryConfig::keep_feedback`] is off).
-    SkillFeedback {
-        /// The step.
-        step: String,
-        /// The feedback.
-        feedback: SkillFeedback,
-    },
-    /// The result of a skill goal.
-    SkillResult {
-        /// The step.
-        step: String,
-        /// The result.
-        result: SkillResult,
-    },
-    /// A scripted (simulated human) event.
-    Event {
-        /// The event.
-        event: SimEvent,
-        /// When in the episode it happened (`start`, `after:<step>`, ...).
-        at: String,
-    },
-    /// How a step ended.
-    StepOutcome {
-        /// The step.
-        step: String,
-        /// Whether the step is considered done.
-        completed: bool,
-        /// Why not, when it is not.
-        cause: Option<String>,
-        /// Attempts made.
-        attempts: u32,
-    },
-    /// Free text (evictions, operator remarks, ...).
-    Note {
-        /// The text.
-        text: String,
-    },
-}
-
-impl Entry {
-    /// The JSON tag of the entry (`keyframe`, `planner_request`, ...).
-    pub fn kind(&self) -> &'static str {
-        match self {
-            Entry::Keyframe { .. } => "keyframe",
-            Entry::PlannerRequest { .. } => "planner_request",
-            Entry::PlannerAnswer { .. } => "planner_answer",
-            Entry::PlannerExchange { .. } => "planner_exchange",
-            Entry::TrackerReinit { .. } => "tracker_reinit",
-            Entry::SkillGoal { .. } => "skill_goal",
-            Entry::SkillFeedback { .. } => "skill_feedback",
-            Entry::SkillResult { .. } => "skill_result",
-            Entry::Event { .. } => "event",
-            Entry::StepOutcome { .. } => "step_outcome",
-            Entry::Note { .. } => "note",
-        }
-    }
-
-    /// The step the entry belongs to, if it names one.
-    pub fn step(&self) -> Option<&str> {
-        match self {
-            Entry::Keyframe { step, .. } => step.as_deref(),
-            Entry::PlannerRequest { step, .. }
-            | Entry::PlannerAnswer { step, .. }
-            | Entry::PlannerExchange { step, .. }
-            | Entry::TrackerReinit { step, .. }
-            | Entry::SkillGoal { step, .. }
-            | Entry::SkillFeedback { step, .. }
-            | Entry::SkillResult { step, .. }
-            | Entry::StepOutcome { step, .. } => Some(step),
-            Entry::Event { .. } | Entry::Note { .. } => None,
-        }
-    }
-}
-
-/// An entry as recorded: its place in the log and the robot time it was recorded at.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct RecordedEntry {
-    /// Position in the episode's log: 0, 1, 2, ...
-    pub seq: u64,
-    /// Stamp of the latest robot state seen when it was recorded, seconds.
-    pub stamp_s: f64,
-    /// The record.
-    pub entry: Entry,
 }
 
 /// How much an episode memory keeps.
@@ -600,8 +457,8 @@ pub mod test_support {
 
 #[cfg(test)]
 mod tests {
-    use gam_core::skill_wire::{Outcome, Phase};
-    use gam_core::wire::PROTOCOL_VERSION;
+    use gam_core::skill_wire::{Outcome, Phase, SkillFeedback, SkillGoal, SkillResult};
+    use gam_core::wire::{SimEvent, PROTOCOL_VERSION};
 
     use super::test_support::{frame, state};
     use super::*;
@@ -693,7 +550,15 @@ mod tests {
     #[test]
     fn entries_are_ordered_with_increasing_seq_and_stamped() {
         let mut m = memory_with_steps(16, 1);
-        m.record(Entry::PlannerRequest { step: "s2".into(), request: serde_json::json!({"context": [0, 1]}) });
+        let request = PlannerRequestRecord {
+            context: vec![
+                ContextRef { keyframe: 0, label: "start".into() },
+                ContextRef { keyframe: 1, label: "x".into() },
+            ],
+            frame_seq: 2,
+            queries: Vec::new(),
+        };
+        m.record(Entry::PlannerRequest { step: "s2".into(), request });
         let fb_state = state(7, 1.75);
         m.record(Entry::SkillFeedback {
             step: "s2".into(),

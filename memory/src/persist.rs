@@ -11,7 +11,7 @@ use serde::{Deserialize, Serialize};
 use gam_core::wire::{Frame, FrameHeader, RobotState};
 use gam_core::{DepthImage, InstanceImage, Rgb8Image};
 
-use crate::{EpisodeMemory, Keyframe, MemoryConfig, MemoryError, RecordedEntry};
+use crate::{Entry, EpisodeMemory, Keyframe, MemoryConfig, MemoryError, RecordedEntry};
 
 /// The version of the on-disk format, `version` in `episode.json`.
 pub const FORMAT_VERSION: u32 = 1;
@@ -423,6 +423,61 @@ impl EpisodeMemory {
     }
 }
 
+/// A keyframe as `episode.json` lists it, without its pixels.
+#[derive(Debug, Clone, PartialEq)]
+pub struct KeyframeInfo {
+    /// Index in the episode, from 0, never reused.
+    pub index: usize,
+    /// What the keyframe marks (`start`, `step:<id>:end`).
+    pub label: String,
+    /// The task-graph step it belongs to, if any.
+    pub step: Option<String>,
+    /// The robot time of the keyframe, seconds.
+    pub stamp_s: f64,
+    /// The RGB PNG, relative to `keyframes/`.
+    pub rgb_file: String,
+}
+
+/// An episode record as written by [`EpisodeMemory::save`], typed, without decoding
+/// any image: what reports, the replay planner and `gam report` read.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EpisodeRecord {
+    /// The episode's id.
+    pub episode_id: String,
+    /// The keyframes that were kept, by increasing index.
+    pub keyframes: Vec<KeyframeInfo>,
+    /// Every entry, in log order.
+    pub entries: Vec<RecordedEntry>,
+}
+
+impl EpisodeRecord {
+    /// Reads `dir/episode.json` (checked as [`EpisodeMemory::load`] checks it); errors
+    /// name the file, and for JSON the line, column and field path.
+    pub fn read(dir: &Path) -> Result<Self, MemoryError> {
+        let json_path = dir.join(EPISODE_FILE);
+        let bytes = std::fs::read(&json_path).map_err(io_error(&json_path))?;
+        let file = parse_episode(&json_path, &bytes)?;
+        validate(&json_path, &file)?;
+        let keyframes = file
+            .keyframes
+            .into_iter()
+            .map(|k| KeyframeInfo {
+                index: k.index,
+                label: k.label,
+                step: k.step,
+                stamp_s: k.stamp_s,
+                rgb_file: k.rgb.file,
+            })
+            .collect();
+        Ok(Self { episode_id: file.episode_id, keyframes, entries: file.entries })
+    }
+
+    /// The entries, in order, without their log position and stamp.
+    pub fn entries(&self) -> impl DoubleEndedIterator<Item = &Entry> {
+        self.entries.iter().map(|e| &e.entry)
+    }
+}
+
 #[cfg(test)]
 #[allow(clippy::unwrap_used, clippy::expect_used)]
 mod tests {
@@ -434,6 +489,18 @@ mod tests {
     use super::*;
     use crate::test_support::{frame, state};
     use crate::{labels, Entry};
+
+    /// An answer with one object point at (`x_px`, 0).
+    fn answer_at(raw: &str, x_px: f64) -> gam_core::planner_wire::SelectAnswer {
+        gam_core::planner_wire::SelectAnswer {
+            selections: vec![gam_core::planner_wire::Selection {
+                role: "object".into(),
+                points: vec![gam_core::PixelPoint::new(x_px, 0.0)],
+                none: false,
+            }],
+            raw: raw.into(),
+        }
+    }
 
     /// A fresh directory under the system temp dir, removed on drop.
     struct TempDir(PathBuf);
@@ -474,11 +541,15 @@ mod tests {
             m.observe_state(&state(s * 10, stamp - 0.05));
             m.record(Entry::PlannerRequest {
                 step: step.clone(),
-                request: serde_json::json!({"queries": ["the red block"], "context": [{"keyframe": 0, "label": "start"}]}),
+                request: crate::PlannerRequestRecord {
+                    context: vec![crate::ContextRef { keyframe: 0, label: "start".into() }],
+                    frame_seq: s,
+                    queries: Vec::new(),
+                },
             });
             m.record(Entry::PlannerAnswer {
                 step: step.clone(),
-                answer: serde_json::json!({"raw": "<points coords=\"1 1 900 400\">red</points>", "x": 1.0 / 3.0}),
+                answer: answer_at("<points coords=\"1 1 900 400\">red</points>", 1.0 / 3.0),
                 latency_ms: 12.345_678_901_234,
             });
             m.record(Entry::PlannerExchange {
@@ -679,7 +750,7 @@ mod tests {
             let stamp = (x % 10_000_000) as f64 * 0.05 / 7.0;
             m.observe_state(&state(i, stamp));
             let latency_ms = f64::from_bits((x >> 12) | 0x3ff0_0000_0000_0000) * 1e-3;
-            m.record(Entry::PlannerAnswer { step: "s".into(), answer: serde_json::json!({"x": stamp}), latency_ms });
+            m.record(Entry::PlannerAnswer { step: "s".into(), answer: answer_at("", stamp), latency_ms });
         }
         let tmp = TempDir::new("floats");
         m.save(&tmp.0).unwrap();

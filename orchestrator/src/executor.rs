@@ -18,7 +18,7 @@ use gam_core::skill_wire::{
     FailureCause, FrameRef, LabelledPoint, Outcome, SkillGoal, SkillLimits, SkillTarget, TrackerAck, TrackerReinit,
 };
 use gam_core::wire::PROTOCOL_VERSION;
-use gam_memory::{Entry, EpisodeMemory, MemorySink};
+use gam_memory::{ContextRef, Entry, EpisodeMemory, MemorySink, PlannerRequestRecord};
 use gam_planners::{ContextFrame, Planner, SelectRequest};
 use gam_scenarios::{Context, EventTime, OnFailure, Step, Trial};
 
@@ -335,12 +335,12 @@ async fn run_step(
                 .collect(),
             objects,
         };
-        let request_json = serde_json::json!({
-            "queries": step.targets,
-            "frame_seq": frame.header.seq,
-            "context": context.iter().map(|k| serde_json::json!({"keyframe": k.index, "label": k.label})).collect::<Vec<_>>(),
-        });
-        memory.record(Entry::PlannerRequest { step: id.into(), request: request_json });
+        let recorded = PlannerRequestRecord {
+            context: context.iter().map(|k| ContextRef { keyframe: k.index, label: k.label.clone() }).collect(),
+            frame_seq: frame.header.seq,
+            queries: step.targets.clone(),
+        };
+        memory.record(Entry::PlannerRequest { step: id.into(), request: recorded });
         let t = Instant::now();
         let selected = c.planner.select(&request).await;
         for exchange in c.planner.take_transcript() {
@@ -357,7 +357,7 @@ async fn run_step(
         };
         memory.record(Entry::PlannerAnswer {
             step: id.into(),
-            answer: serde_json::to_value(&answer).unwrap_or_default(),
+            answer: answer.clone(),
             latency_ms: t.elapsed().as_secs_f64() * 1e3,
         });
         trace.line(&format!("step {id}: planner {}: {}", c.planner.name(), answer.raw));

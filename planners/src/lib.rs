@@ -267,22 +267,18 @@ impl ReplayPlanner {
         let entries = std::fs::read_dir(&episodes).map_err(|e| err(format!("{}: {e}", episodes.display())))?;
         let mut answers = BTreeMap::new();
         for entry in entries.flatten() {
-            let path = entry.path().join("episode.json");
-            let Ok(text) = std::fs::read_to_string(&path) else { continue };
-            let record: serde_json::Value =
-                serde_json::from_str(&text).map_err(|e| err(format!("{}: {e}", path.display())))?;
-            let id = entry.file_name().to_string_lossy().into_owned();
-            let mut list = Vec::new();
-            for e in record["entries"].as_array().map(Vec::as_slice).unwrap_or_default() {
-                let e = &e["entry"];
-                if e["type"] == "planner_answer" {
-                    let step = e["step"].as_str().unwrap_or_default().to_owned();
-                    let answer: SelectAnswer = serde_json::from_value(e["answer"].clone())
-                        .map_err(|x| err(format!("{}: a planner answer of `{step}`: {x}", path.display())))?;
-                    list.push((step, answer));
-                }
+            if !entry.path().join(gam_memory::EPISODE_FILE).is_file() {
+                continue;
             }
-            answers.insert(id, list);
+            let record = gam_memory::EpisodeRecord::read(&entry.path()).map_err(|e| err(e.to_string()))?;
+            let list = record
+                .entries()
+                .filter_map(|e| match e {
+                    gam_memory::Entry::PlannerAnswer { step, answer, .. } => Some((step.clone(), answer.clone())),
+                    _ => None,
+                })
+                .collect();
+            answers.insert(entry.file_name().to_string_lossy().into_owned(), list);
         }
         Ok(Self { dir: dir.to_path_buf(), answers, current: Vec::new(), next: 0 })
     }
@@ -386,10 +382,9 @@ mod tests {
             selections: vec![Selection { role: "object".into(), points: vec![PixelPoint::new(3.0, 4.0)], none: false }],
             raw: "object: (3, 4)".into(),
         };
-        let record = serde_json::json!({"entries": [
-            {"seq": 0, "stamp_s": 0.0, "entry": {"type": "planner_answer", "step": "a", "answer": answer, "latency_ms": 1.0}}
-        ]});
-        std::fs::write(ep.join("episode.json"), record.to_string()).unwrap();
+        let mut memory = gam_memory::EpisodeMemory::new("t/id/000", gam_memory::MemoryConfig::default());
+        memory.record(gam_memory::Entry::PlannerAnswer { step: "a".into(), answer, latency_ms: 1.0 });
+        memory.save(&ep).unwrap();
         let mut p = ReplayPlanner::from_run_dir(&dir).unwrap();
         let rt = tokio_free_block_on(p.begin_episode(&EpisodeInfo { id: "t_id_000".into() }));
         assert!(rt.is_ok());

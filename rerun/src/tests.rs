@@ -56,12 +56,22 @@ fn what_the_memory_sees_is_in_the_file_and_clouds_stay_out_of_the_memory() {
     m.add_keyframe("start", None, frame(0, 64, 48), state(0, 0.0));
     m.record(Entry::PlannerRequest {
         step: "s1".into(),
-        request: serde_json::json!({"queries": [{"role": "object", "text": "the red block"}]}),
+        request: serde_json::from_value(serde_json::json!({"context": [], "frame_seq": 1, "queries": [{
+            "role": "object", "text": "the red block", "form": "object", "referent": null, "candidates": [], "position_m": null
+        }]}))
+        .unwrap(),
     });
     m.observe_frame(frame(1, 64, 48), true);
     m.record(Entry::PlannerAnswer {
         step: "s1".into(),
-        answer: serde_json::json!({"raw": "r", "selections": [{"role": "object", "points": [{"x_px": 20.0, "y_px": 20.0}]}]}),
+        answer: gam_core::planner_wire::SelectAnswer {
+            selections: vec![gam_core::planner_wire::Selection {
+                role: "object".into(),
+                points: vec![gam_core::PixelPoint::new(20.0, 20.0)],
+                none: false,
+            }],
+            raw: "r".into(),
+        },
         latency_ms: 1.0,
     });
     m.record(Entry::SkillFeedback { step: "s1".into(), feedback: feedback(1, 101, 0.3) });

@@ -6,6 +6,7 @@ use std::sync::mpsc::Receiver;
 
 use gam_core::geometry::PixelPoint;
 use gam_core::nalgebra::Isometry3;
+use gam_core::planner_wire::SelectAnswer;
 use gam_core::robot::{RobotModel, Shape};
 use gam_core::skill_wire::{Outcome, SkillFeedback};
 use gam_core::wire::{Frame, RobotState};
@@ -261,14 +262,8 @@ impl Writer {
             Entry::Keyframe { .. } => {}
             Entry::PlannerRequest { step, request } => {
                 self.queries.clear();
-                if let Some(qs) = request.get("queries").and_then(|q| q.as_array()) {
-                    for q in qs {
-                        if let (Some(role), Some(text)) =
-                            (q.get("role").and_then(|v| v.as_str()), q.get("text").and_then(|v| v.as_str()))
-                        {
-                            self.queries.insert(role.to_owned(), text.to_owned());
-                        }
-                    }
+                for q in &request.queries {
+                    self.queries.insert(q.role.clone(), q.text.clone());
                 }
                 let mut asked: Vec<String> = self.queries.iter().map(|(r, t)| format!("{r}: {t}")).collect();
                 asked.sort();
@@ -347,25 +342,24 @@ impl Writer {
         }
     }
 
-    fn on_answer(&mut self, step: &str, answer: &serde_json::Value, latency_ms: f64) {
+    fn on_answer(&mut self, step: &str, answer: &SelectAnswer, latency_ms: f64) {
         let mut pts = Vec::new();
         let mut labels = Vec::new();
         let mut colours = Vec::new();
-        for s in answer.get("selections").and_then(|v| v.as_array()).into_iter().flatten() {
-            let role = s.get("role").and_then(|v| v.as_str()).unwrap_or("?");
+        for s in &answer.selections {
+            let role = s.role.as_str();
             let query = self.queries.get(role).cloned().unwrap_or_default();
-            for p in s.get("points").and_then(|v| v.as_array()).into_iter().flatten() {
-                if let (Some(x), Some(y)) =
-                    (p.get("x_px").and_then(|v| v.as_f64()), p.get("y_px").and_then(|v| v.as_f64()))
-                {
-                    pts.push(PixelPoint::new(x, y));
-                    labels.push(format!("{role}: {query}"));
-                    colours.push(role_colour(role, false));
-                }
+            for p in &s.points {
+                pts.push(*p);
+                labels.push(format!("{role}: {query}"));
+                colours.push(role_colour(role, false));
             }
         }
-        let raw = answer.get("raw").and_then(|v| v.as_str()).unwrap_or("");
-        self.text("log/planner", &format!("{step}: answered in {latency_ms:.0} ms: {raw}"), rr::TextLogLevel::INFO);
+        self.text(
+            "log/planner",
+            &format!("{step}: answered in {latency_ms:.0} ms: {}", answer.raw),
+            rr::TextLogLevel::INFO,
+        );
         // On the frame the planner looked at: the latest one logged.
         if let Some(t) = self.frames.back().map(|f| f.1) {
             self.at(t);

@@ -134,45 +134,28 @@ fn thumbnail(png: &Path, points: &[Point]) -> Option<String> {
 
 /// The thumbnails of one episode record directory.
 fn episode_thumbs(dir: &Path) -> Vec<Thumb> {
-    let Ok(text) = std::fs::read_to_string(dir.join("episode.json")) else { return Vec::new() };
-    let Ok(record) = serde_json::from_str::<serde_json::Value>(&text) else { return Vec::new() };
-    let keyframes = record["keyframes"].as_array().cloned().unwrap_or_default();
-    let entries = record["entries"].as_array().cloned().unwrap_or_default();
+    let Ok(record) = gam_memory::EpisodeRecord::read(dir) else { return Vec::new() };
     // The points each step's tracker was (last) reinitialised with.
     let points_of = |step: &str| -> Vec<Point> {
-        entries
-            .iter()
-            .rev()
-            .map(|e| &e["entry"])
-            .find(|e| e["type"] == "tracker_reinit" && e["step"].as_str() == Some(step))
-            .and_then(|e| e["points"].as_array())
-            .map(|ps| {
-                ps.iter()
-                    .filter_map(|p| {
-                        Some((
-                            p["label"].as_str()?.to_owned(),
-                            p["point"]["x_px"].as_f64()?,
-                            p["point"]["y_px"].as_f64()?,
-                        ))
-                    })
-                    .collect()
-            })
-            .unwrap_or_default()
+        let last = record.entries().rev().find_map(|e| match e {
+            gam_memory::Entry::TrackerReinit { step: s, points, .. } if s == step => Some(points),
+            _ => None,
+        });
+        last.map(|ps| ps.iter().map(|p| (p.label.clone(), p.point.x_px, p.point.y_px)).collect()).unwrap_or_default()
     };
     let mut thumbs = Vec::new();
-    for (i, k) in keyframes.iter().enumerate() {
-        let Some(file) = k["rgb"]["file"].as_str() else { continue };
-        let label = k["label"].as_str().unwrap_or("");
+    for (i, k) in record.keyframes.iter().enumerate() {
         // `step:<id>:end` names the step with its iteration (`clear#2`); `step` does not.
-        let next_step = keyframes.get(i + 1).and_then(|n| {
-            n["label"].as_str().and_then(|l| l.strip_prefix("step:")?.strip_suffix(":end")).or(n["step"].as_str())
-        });
+        let next_step = record
+            .keyframes
+            .get(i + 1)
+            .and_then(|n| n.label.strip_prefix("step:").and_then(|l| l.strip_suffix(":end")).or(n.step.as_deref()));
         let points = next_step.map(points_of).unwrap_or_default();
         let caption = match next_step {
-            Some(s) if !points.is_empty() => format!("{label} · points for {s}"),
-            _ => label.to_owned(),
+            Some(s) if !points.is_empty() => format!("{} · points for {s}", k.label),
+            _ => k.label.clone(),
         };
-        if let Some(data_url) = thumbnail(&dir.join("keyframes").join(file), &points) {
+        if let Some(data_url) = thumbnail(&dir.join(gam_memory::KEYFRAMES_DIR).join(&k.rgb_file), &points) {
             thumbs.push(Thumb { caption, data_url });
         }
     }
