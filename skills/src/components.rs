@@ -150,7 +150,7 @@ pub fn trackers() -> Registry<TrackerChoice, (), ComponentError> {
 /// The name the tracker of `spec` is served under (`<ns>/tracker/<name>/...`): the
 /// built-in tracker's own name, or NAME of `zenoh=NAME`.
 pub fn tracker_service_name(spec: &str) -> &str {
-    gam_core::plugin::Spec::parse(spec).arg.filter(|_| spec.starts_with("zenoh=")).unwrap_or(spec)
+    spec.strip_prefix("zenoh=").unwrap_or(spec)
 }
 
 #[cfg(test)]

@@ -80,11 +80,12 @@ impl TrackerSlot {
         self.robot = Some(robot);
     }
 
-    /// The robot's own pixels on `frame` at `state`, when the slot knows the robot.
-    pub fn robot_view(&self, frame: &Frame, state: &RobotState) -> Option<Arc<RobotView>> {
-        let mut robot = self.robot.clone()?;
+    /// The robot's own pixels on `frame` at `state`, when the slot knows the robot (its
+    /// model is posed in place: no copy per frame).
+    pub fn robot_view(&mut self, frame: &Frame, state: &RobotState) -> Option<Arc<RobotView>> {
+        let robot = self.robot.as_mut()?;
         Some(Arc::new(RobotView::compute(
-            &mut robot,
+            robot,
             &frame.camera(),
             &state.q_rad,
             state.gripper_width_m,
@@ -165,9 +166,9 @@ impl TrackerBackend for SlotBackend {
     }
 
     async fn reinit(&self, req: TrackerReinit) -> Result<TrackerAck, ErrorReply> {
-        let (name, with_instance) = {
+        let (name, with_instance, knows_robot) = {
             let s = self.slot.lock().map_err(|_| poisoned())?;
-            (s.name(), s.needs_instance_ids())
+            (s.name(), s.needs_instance_ids(), s.robot.is_some())
         };
         let frame = self
             .world
@@ -191,7 +192,6 @@ impl TrackerBackend for SlotBackend {
             }
         }
         // The robot's own pixels on this frame, when the slot knows the robot's model.
-        let knows_robot = self.slot.lock().map_err(|_| poisoned())?.robot.is_some();
         let state =
             match knows_robot {
                 true => Some(self.world.state().await.map_err(|e| {
