@@ -14,17 +14,21 @@
 //!   seeded region growing ([`grow`]) with colour and depth continuity, bounded in radius
 //!   and size, leaving out table and robot and optionally everything inside or outside a
 //!   sphere (the hand and what it holds).
+//! - [`PerceptionParams`]: the one parameter set (table tolerance, colour distance,
+//!   region limits, the hand's sphere) that the grounder and the tracker share.
 //! - [`fit`]: oriented 3D boxes from segment points ([`fit_box`]): MAD outlier
 //!   rejection, minimum-area rectangle of the footprint (rotating calipers on the convex
 //!   hull), height from the table (or the lowest visible point of an object in the air)
 //!   to the visible top.
 
 pub mod fit;
+mod params;
 pub mod robot;
 pub mod segment;
 #[cfg(any(test, feature = "test-scenes"))]
 pub mod test_scenes;
 
 pub use fit::{convex_hull, fit_box, min_area_caliper, CaliperRect, FitParams, Support};
+pub use params::PerceptionParams;
 pub use robot::{robot_mask, RobotMask, RobotView, DEFAULT_ROBOT_MARGIN_M};
 pub use segment::{grow, ColorSpace, FrameView, GrowParams, Scratch, Segment, ShadedColor, TablePlane};

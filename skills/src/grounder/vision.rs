@@ -15,7 +15,7 @@
 //!    seeds' colour ([`gam_perception::ShadedColor`]: robust to shading, light colour
 //!    and saturation), colour and depth continuity, table and robot pixels left out,
 //!    bounded in radius and size. While the gripper holds something, a segment seeded
-//!    next to the TCP (the held object) stays within [`VisionConfig::held_radius_m`] of
+//!    next to the TCP (the held object) stays within [`PerceptionParams::held_radius_m`] of
 //!    it, and any other leaves that sphere out, so that a destination never swallows the
 //!    carried object and the carried object never swallows the destination.
 //! 3. Boxes: the 2D box around the segment; the 3D box from the segment's points
@@ -41,36 +41,21 @@ use gam_core::wire::Frame;
 
 use super::{pixel_features, Grounder, GrounderError, Grounding, GroundingInput, Prompt};
 use crate::observation::GroundedObject;
-use gam_perception::segment::{median, FrameView, GrowParams, PixelInfo, Scratch, ShadedColor};
-use gam_perception::{fit_box, grow, FitParams, RobotView, Support};
+use gam_perception::segment::{median, FrameView, PixelInfo, Scratch, ShadedColor};
+use gam_perception::{fit_box, grow, FitParams, PerceptionParams, RobotView, Support};
 
 /// Settings of the [`VisionGrounder`].
 #[derive(Debug, Clone, PartialEq)]
 pub struct VisionConfig {
-    /// Pixels within this height of the table plane are the table, metres.
-    pub table_tol_m: f32,
-    /// Largest shading-robust colour distance to the seed colour.
-    pub color_threshold: f32,
-    /// The colour threshold is this many times larger for saturated pixels.
-    pub clipped_factor: f32,
-    /// Lightness weight of the colour distance.
-    pub l_weight: f32,
-    /// Largest camera-depth jump between neighbouring pixels of one segment, metres.
-    pub max_step_m: f32,
-    /// Largest (x, y) distance of a segment pixel from the first seed, metres (the
-    /// largest objects are about 15 cm from their centre).
-    pub max_radius_m: f32,
-    /// Largest segment, pixels.
-    pub max_pixels: usize,
+    /// The settings shared with the segment tracker: table tolerance, colour distance,
+    /// region limits, the hand's sphere (a segment seeded within `held_seed_m` of a
+    /// closed gripper's TCP is kept within `held_radius_m` of it; any other leaves that
+    /// sphere out).
+    pub perception: PerceptionParams,
     /// Smallest segment that grounds a prompt, pixels.
     pub min_support_px: usize,
     /// A seed off every object may move to the nearest object pixel this close, pixels.
     pub seed_snap_px: u32,
-    /// With the gripper closed, a segment seeded within `held_seed_m` of the TCP (on what
-    /// the hand holds) is kept within this distance of it, and any other segment leaves
-    /// out the sphere of this radius around it, metres.
-    pub held_radius_m: f32,
-    pub held_seed_m: f32,
     /// Size of the flat spot a destination prompt on the table grounds to, metres.
     pub spot_size_m: [f64; 3],
     pub fit: FitParams,
@@ -86,37 +71,13 @@ pub struct VisionConfig {
 impl Default for VisionConfig {
     fn default() -> Self {
         Self {
-            table_tol_m: 0.003,
-            color_threshold: 18.0,
-            clipped_factor: 2.0,
-            l_weight: 0.2,
-            max_step_m: 0.015,
-            max_radius_m: 0.2,
-            max_pixels: 40_000,
+            perception: PerceptionParams::default(),
             min_support_px: 12,
             seed_snap_px: 2,
-            held_radius_m: 0.065,
-            held_seed_m: 0.055,
             spot_size_m: [0.05, 0.05, 0.001],
             fit: FitParams::default(),
             keep_occluded_boxes: true,
             occluded_share: 0.02,
-        }
-    }
-}
-
-impl VisionConfig {
-    fn grow_params(&self) -> GrowParams {
-        GrowParams {
-            color_threshold: self.color_threshold,
-            clipped_factor: self.clipped_factor,
-            l_weight: self.l_weight,
-            max_step_m: self.max_step_m,
-            max_radius_m: self.max_radius_m,
-            max_pixels: self.max_pixels,
-            origin_xy_m: None,
-            exclude_sphere: None,
-            include_sphere: None,
         }
     }
 }
@@ -218,7 +179,7 @@ impl VisionGrounder {
         }
         let mut scratch = self.scratch.lock().map_err(|_| err("scratch buffers poisoned".into()))?;
         scratch.begin_frame(w * h);
-        let view = FrameView::estimate(frame, robot.map(|r| &r.mask), self.config.table_tol_m);
+        let view = FrameView::estimate(frame, robot.map(|r| &r.mask), self.config.perception.table_tol_m);
         let objects = prompts.iter().map(|p| self.ground_prompt(&view, &mut scratch, p, robot)).collect();
         Ok(Grounding { objects, depth: frame.depth.clone(), features: pixel_features(frame) })
     }
@@ -237,15 +198,15 @@ impl VisionGrounder {
             Seeds::None => return None,
         };
         let model = seed_color(view, s, &seeds)?;
-        let mut params = cfg.grow_params();
+        let mut params = cfg.perception.grow_params();
         if let Some(r) = robot.filter(|r| r.is_holding()) {
             // The hand holds something: a segment seeded on it stays around the TCP; any
             // other (the destination it is lowered into) leaves that sphere out.
             let tcp = r.tcp_base_m.map(|v| v as f32);
             let first = view.pixel(s, seeds[0]).p;
             let d = ((first[0] - tcp[0]).powi(2) + (first[1] - tcp[1]).powi(2) + (first[2] - tcp[2]).powi(2)).sqrt();
-            let sphere = Some((tcp, cfg.held_radius_m));
-            if d < cfg.held_seed_m {
+            let sphere = Some((tcp, cfg.perception.held_radius_m));
+            if d < cfg.perception.held_seed_m {
                 params.include_sphere = sphere;
             } else {
                 params.exclude_sphere = sphere;

@@ -21,7 +21,7 @@
 //! of them (and from those on pieces of the object an occluder split off) is the object
 //! now: bounded to the object's footprint radius around the prediction, the robot's
 //! pixels left out, and while the gripper holds something, kept within
-//! [`SegmentConfig::held_radius_m`] of the TCP for the object in the hand and kept out of
+//! [`PerceptionParams::held_radius_m`] of the TCP for the object in the hand and kept out of
 //! that sphere for any other (a destination never takes the carried object). The point moves with the segment's centroid plus its offset and is put on the
 //! segment pixel nearest to that position. Occlusion: while the segment keeps at least
 //! [`SegmentConfig::visible_fraction`] of the reference support the point follows the
@@ -43,31 +43,21 @@ use std::sync::Arc;
 use gam_core::nalgebra::Point3;
 use gam_core::wire::Frame;
 use gam_core::PixelPoint;
-use serde::{Deserialize, Serialize};
 
 use super::{check_points_inside, check_rgb, LabelledPoint, TrackedPoint, Tracker, TrackerError};
 use crate::grounder::vision::seed_color;
 use gam_perception::segment::{matches, ColorSpace, FrameView, GrowParams, Scratch, ShadedColor, TablePlane};
-use gam_perception::{grow, RobotView};
+use gam_perception::{grow, PerceptionParams, RobotView};
 
 /// Settings of the [`SegmentTracker`].
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SegmentConfig {
-    /// Pixels within this height of the table plane are the table, metres.
-    pub table_tol_m: f32,
-    /// Largest shading-robust colour distance to the object's colour.
-    pub color_threshold: f32,
-    /// The colour threshold is this many times larger for saturated pixels.
-    pub clipped_factor: f32,
-    /// Lightness weight of the colour distance.
-    pub l_weight: f32,
-    /// Largest camera-depth jump between neighbouring pixels of a segment, metres.
-    pub max_step_m: f32,
-    /// Largest radius of an object's segment at reinit, metres.
-    pub max_radius_m: f32,
-    /// Largest segment, pixels.
-    pub max_pixels: usize,
+    /// The settings shared with the vision grounder: table tolerance, colour distance,
+    /// region limits (`max_radius_m` bounds an object's segment at reinit), the hand's
+    /// sphere (a point given within `held_seed_m` of a closed gripper's TCP is on what it
+    /// holds, which lies within `held_radius_m` of the TCP; other objects leave that
+    /// sphere out).
+    pub perception: PerceptionParams,
     /// Below this share of the reference support an object point is not visible.
     pub visible_fraction: f32,
     /// Below this many pixels an object point is not visible.
@@ -79,16 +69,11 @@ pub struct SegmentConfig {
     /// A closed gripper whose TCP is this close to an object's mean visible point holds
     /// it, metres.
     pub attach_distance_m: f32,
-    /// A point given this close to a closed gripper's TCP is on what it holds, metres.
-    pub held_seed_m: f32,
     /// How far an object may be from its predicted position, metres: static, in the
     /// hand, or predicted from image velocity alone.
     pub reach_static_m: f32,
     pub reach_held_m: f32,
     pub reach_free_m: f32,
-    /// With the gripper closed, an object in the hand lies within this distance of the
-    /// TCP, and other objects leave out the sphere of this radius around it, metres.
-    pub held_radius_m: f32,
     /// A background point is visible while the depth there is within this of the table's.
     pub background_depth_tol_m: f32,
 }
@@ -96,23 +81,15 @@ pub struct SegmentConfig {
 impl Default for SegmentConfig {
     fn default() -> Self {
         Self {
-            table_tol_m: 0.003,
-            color_threshold: 18.0,
-            clipped_factor: 2.0,
-            l_weight: 0.2,
-            max_step_m: 0.015,
-            max_radius_m: 0.2,
-            max_pixels: 40_000,
+            perception: PerceptionParams::default(),
             visible_fraction: 0.08,
             min_support_px: 6,
             lost_after_frames: 3,
             search_margin_px: 24.0,
             attach_distance_m: 0.045,
-            held_seed_m: 0.055,
             reach_static_m: 0.04,
             reach_held_m: 0.08,
             reach_free_m: 0.15,
-            held_radius_m: 0.065,
             background_depth_tol_m: 0.01,
         }
     }
@@ -212,21 +189,6 @@ impl SegmentTracker {
         &self.config
     }
 
-    fn grow_params(&self) -> GrowParams {
-        let c = &self.config;
-        GrowParams {
-            color_threshold: c.color_threshold,
-            clipped_factor: c.clipped_factor,
-            l_weight: c.l_weight,
-            max_step_m: c.max_step_m,
-            max_radius_m: c.max_radius_m,
-            max_pixels: c.max_pixels,
-            origin_xy_m: None,
-            exclude_sphere: None,
-            include_sphere: None,
-        }
-    }
-
     fn check_depth(frame: &Frame) -> Result<(), TrackerError> {
         let n = frame.rgb.pixel_count();
         if frame.depth.data.len() != n
@@ -260,11 +222,11 @@ impl SegmentTracker {
         let Some(model) = seed_color(view, &mut self.scratch, &[i]) else {
             return Anchor::Nothing;
         };
-        let mut params = self.grow_params();
+        let mut params = self.config.perception.grow_params();
         if let Some(r) = robot.filter(|r| r.is_holding()) {
             let tcp = r.tcp_base_m.map(|v| v as f32);
-            let sphere = Some((tcp, self.config.held_radius_m));
-            if dist3(info.p, tcp) < self.config.held_seed_m {
+            let sphere = Some((tcp, self.config.perception.held_radius_m));
+            if dist3(info.p, tcp) < self.config.perception.held_seed_m {
                 params.include_sphere = sphere;
             } else {
                 params.exclude_sphere = sphere;
@@ -345,10 +307,10 @@ impl SegmentTracker {
             let tcp = r.tcp_base_m.map(|v| v as f32);
             if in_hand {
                 // What the hand holds lies around the TCP.
-                params.include_sphere = Some((tcp, config.held_radius_m));
+                params.include_sphere = Some((tcp, config.perception.held_radius_m));
             } else {
                 // Anything else leaves out the hand and what it holds.
-                params.exclude_sphere = Some((tcp, config.held_radius_m));
+                params.exclude_sphere = Some((tcp, config.perception.held_radius_m));
             }
         }
         // Candidate seeds: matching pixels in the window whose base-frame point lies within
@@ -447,7 +409,7 @@ impl Tracker for SegmentTracker {
         Self::check_depth(frame)?;
         check_points_inside(points, frame.rgb.width_px, frame.rgb.height_px)?;
         self.scratch.begin_frame(frame.rgb.pixel_count());
-        let view = FrameView::estimate(frame, robot.as_deref().map(|r| &r.mask), self.config.table_tol_m);
+        let view = FrameView::estimate(frame, robot.as_deref().map(|r| &r.mask), self.config.perception.table_tol_m);
         let mut tracks = Vec::with_capacity(points.len());
         for p in points {
             let anchor = self.anchor_at(&view, p.point, robot.as_deref());
@@ -486,9 +448,9 @@ impl Tracker for SegmentTracker {
             robot.as_deref().map(|r| &r.mask),
             colors,
             self.plane.clone(),
-            self.config.table_tol_m,
+            self.config.perception.table_tol_m,
         );
-        let params = self.grow_params();
+        let params = self.config.perception.grow_params();
         let before = self.robot_before;
         for t in &mut self.tracks {
             match &mut t.anchor {
