@@ -2,8 +2,20 @@
 //! goal id) over zenoh, the [`Skill`] trait a server hosts, the [`SkillServer`] that
 //! serves any implementation, and the [`SkillClient`] that sends goals and notices a
 //! server that is gone (liveliness) within a second.
+//!
+//! A goal travels one of two ways, with the same messages: as a query on
+//! `<ns>/skill/<name>/goal` answered by several replies (the form any zenoh peer can
+//! call), or as a put on `<ns>/skill/<name>/goals/<client>` answered by puts on
+//! `<ns>/skill/<name>/replies/<client>` (the fast form: a zenoh put and its subscriber
+//! cost about half a query's round trip). The server serves both; the client uses the
+//! put form whenever the skill subscribes to it, the query form otherwise.
 
+use std::collections::HashMap;
+use std::future::Future;
+use std::pin::Pin;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
+use std::task::Poll;
 use std::time::{Duration, Instant};
 
 use async_trait::async_trait;
@@ -12,9 +24,10 @@ use gam_core::keys::KeySpace;
 use gam_core::skill_wire::{CancelRequest, FailureCause, SkillFeedback, SkillGoal, SkillReply, SkillResult, ROLES};
 use gam_core::wire::{ErrorCode, ErrorReply, PROTOCOL_VERSION};
 use tokio::sync::{mpsc, watch};
+use zenoh::qos::CongestionControl;
 use zenoh::query::{ConsolidationMode, Query};
 use zenoh::sample::SampleKind;
-use zenoh::Session;
+use zenoh::{Session, Wait};
 
 /// What a running goal sees of its server: where to send feedback, and whether it
 /// was cancelled.
@@ -24,12 +37,54 @@ pub struct GoalContext {
     cancel: watch::Receiver<bool>,
 }
 
-/// Where feedback goes: straight back as a reply to the goal's query (the server's
-/// case: no task hop between the skill and the wire), or into a channel.
+/// Where feedback goes: straight back to the goal's client (the server's case: no task
+/// hop between the skill and the wire), or into a channel.
 #[derive(Debug, Clone)]
 enum FeedbackSink {
-    Query(Query),
+    Reply(Responder),
     Channel(mpsc::UnboundedSender<SkillFeedback>),
+}
+
+/// Where a goal's replies go: its query (the query form), or puts on the client's reply
+/// key (the put form).
+#[derive(Debug, Clone)]
+enum Responder {
+    Query(Query),
+    Put { session: Session, key: String },
+}
+
+impl Responder {
+    /// Sends one reply, at once (express: not held back for batching).
+    fn reply(&self, reply: &SkillReply) -> bool {
+        let bytes = codec::encode_json(reply);
+        match self {
+            Responder::Query(query) => query.reply(query.key_expr().clone(), bytes).express(true).wait().is_ok(),
+            Responder::Put { session, key } => session
+                .put(key.as_str(), bytes)
+                .express(true)
+                .congestion_control(CongestionControl::Block)
+                .wait()
+                .is_ok(),
+        }
+    }
+
+    /// Refuses goal `goal_id`: an error reply on the query, a `refused` put otherwise.
+    fn refuse(&self, goal_id: &str, error: &ErrorReply) {
+        tracing::warn!(error = %error, "goal refused");
+        match self {
+            Responder::Query(query) => {
+                let _ = query.reply_err(codec::encode_json(error)).wait();
+            }
+            Responder::Put { .. } => {
+                let refused = SkillReply::Refused {
+                    v: PROTOCOL_VERSION,
+                    goal_id: goal_id.to_owned(),
+                    error: error.error.clone(),
+                };
+                self.reply(&refused);
+            }
+        }
+    }
 }
 
 impl GoalContext {
@@ -40,16 +95,16 @@ impl GoalContext {
         (Self { feedback: FeedbackSink::Channel(tx), cancel: crx }, rx, ctx)
     }
 
-    /// A context whose feedback is replied on `query`, and its cancel switch.
-    fn replying_on(query: Query) -> (Self, watch::Sender<bool>) {
+    /// A context whose feedback goes to the goal's client, and its cancel switch.
+    fn replying_to(responder: Responder) -> (Self, watch::Sender<bool>) {
         let (ctx, crx) = watch::channel(false);
-        (Self { feedback: FeedbackSink::Query(query), cancel: crx }, ctx)
+        (Self { feedback: FeedbackSink::Reply(responder), cancel: crx }, ctx)
     }
 
     pub fn send_feedback(&self, feedback: SkillFeedback) {
         match &self.feedback {
-            FeedbackSink::Query(query) => {
-                send_reply(query, &SkillReply::Feedback { v: PROTOCOL_VERSION, feedback });
+            FeedbackSink::Reply(responder) => {
+                responder.reply(&SkillReply::Feedback { v: PROTOCOL_VERSION, feedback });
             }
             FeedbackSink::Channel(tx) => {
                 let _ = tx.send(feedback);
@@ -137,10 +192,11 @@ struct Running {
     done: watch::Receiver<bool>,
 }
 
-/// Serves one [`Skill`] on `<ns>/skill/<name>/goal` and `/cancel`, with a liveliness
-/// token `<ns>/alive/skill/<name>`. One goal runs at a time.
+/// Serves one [`Skill`] on `<ns>/skill/<name>/goal` (queries), `/goals/*` (puts) and
+/// `/cancel`, with a liveliness token `<ns>/alive/skill/<name>`. One goal runs at a time.
 pub struct SkillServer {
     _goal: zenoh::query::Queryable<()>,
+    _goal_puts: zenoh::pubsub::Subscriber<()>,
     _cancel: zenoh::pubsub::Subscriber<()>,
     _token: zenoh::liveliness::LivelinessToken,
     name: String,
@@ -150,17 +206,6 @@ impl std::fmt::Debug for SkillServer {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("SkillServer").field("name", &self.name).finish()
     }
-}
-
-fn send_reply(query: &Query, reply: &SkillReply) -> bool {
-    use zenoh::Wait;
-    query.reply(query.key_expr().clone(), codec::encode_json(reply)).wait().is_ok()
-}
-
-fn send_error(query: &Query, reply: &ErrorReply) {
-    use zenoh::Wait;
-    tracing::warn!(error = %reply, "goal refused");
-    let _ = query.reply_err(codec::encode_json(reply)).wait();
 }
 
 impl SkillServer {
@@ -173,13 +218,24 @@ impl SkillServer {
         let zerr = |e: zenoh::Error| SkillError::Zenoh(e.to_string());
         let running: Arc<Mutex<Option<Running>>> = Arc::new(Mutex::new(None));
         let handle = tokio::runtime::Handle::current();
-        let r2 = running.clone();
+        let (r2, skill2, handle2) = (running.clone(), skill.clone(), handle.clone());
         let goal = session
             .declare_queryable(keys.skill_goal(name))
             .callback(move |query| {
-                let skill = skill.clone();
-                let running = r2.clone();
-                handle.spawn(serve_goal(query, skill, running));
+                let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+                handle2.spawn(serve_goal(bytes, Responder::Query(query), skill2.clone(), r2.clone()));
+            })
+            .await
+            .map_err(zerr)?;
+        // The put form: the client's id is the last chunk of the key it put on.
+        let (r2, keys2, name2, s2) = (running.clone(), keys.clone(), name.to_owned(), session.clone());
+        let goal_puts = session
+            .declare_subscriber(keys.skill_goal_puts(name))
+            .callback(move |sample| {
+                let client = sample.key_expr().as_str().rsplit('/').next().unwrap_or_default();
+                let responder = Responder::Put { session: s2.clone(), key: keys2.skill_replies(&name2, client) };
+                let bytes = sample.payload().to_bytes().into_owned();
+                handle.spawn(serve_goal(bytes, responder, skill.clone(), r2.clone()));
             })
             .await
             .map_err(zerr)?;
@@ -201,32 +257,39 @@ impl SkillServer {
             .map_err(zerr)?;
         let token = session.liveliness().declare_token(keys.alive(&format!("skill/{name}"))).await.map_err(zerr)?;
         tracing::info!(skill = name, key = %keys.skill_goal(name), "skill serving");
-        Ok(Self { _goal: goal, _cancel: cancel, _token: token, name: name.into() })
+        Ok(Self { _goal: goal, _goal_puts: goal_puts, _cancel: cancel, _token: token, name: name.into() })
     }
 }
 
-async fn serve_goal(query: Query, skill: Arc<dyn Skill>, running: Arc<Mutex<Option<Running>>>) {
-    let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+async fn serve_goal(bytes: Vec<u8>, to: Responder, skill: Arc<dyn Skill>, running: Arc<Mutex<Option<Running>>>) {
     let goal: SkillGoal = match codec::decode_json(&bytes) {
         Ok(g) => g,
-        Err(e) => return send_error(&query, &ErrorReply::from_codec(&e)),
+        Err(e) => {
+            // The id, if the goal was readable that far, so that the client can match the refusal.
+            let id = serde_json::from_slice::<serde_json::Value>(&bytes)
+                .ok()
+                .and_then(|v| v.get("goal_id").and_then(|g| g.as_str()).map(str::to_owned))
+                .unwrap_or_default();
+            return to.refuse(&id, &ErrorReply::from_codec(&e));
+        }
     };
+    let id = goal.goal_id.clone();
     if let Err(e) = validate_common(&goal) {
-        return send_error(&query, &e);
+        return to.refuse(&id, &e);
     }
     if let Err(e) = skill.validate(&goal).await {
-        return send_error(&query, &e);
+        return to.refuse(&id, &e);
     }
     // One goal at a time: refuse, or preempt the running one and wait for it to end.
     let previous = {
         let Ok(guard) = running.lock() else {
-            return send_error(&query, &ErrorReply::new(ErrorCode::Internal, "server state poisoned", None));
+            return to.refuse(&id, &ErrorReply::new(ErrorCode::Internal, "server state poisoned", None));
         };
         match guard.as_ref() {
             Some(r) if !*r.done.borrow() => {
                 if !goal.preempt {
-                    return send_error(
-                        &query,
+                    return to.refuse(
+                        &id,
                         &ErrorReply::new(
                             ErrorCode::Busy,
                             format!("goal `{}` is running; send with preempt = true to replace it", r.goal_id),
@@ -247,22 +310,24 @@ async fn serve_goal(query: Query, skill: Arc<dyn Skill>, running: Arc<Mutex<Opti
             }
         }
     }
-    let (ctx, cancel_tx) = GoalContext::replying_on(query.clone());
+    let (ctx, cancel_tx) = GoalContext::replying_to(to.clone());
     let (done_tx, done_rx) = watch::channel(false);
     {
         let Ok(mut guard) = running.lock() else { return };
         if guard.as_ref().is_some_and(|r| !*r.done.borrow()) {
             // Another goal got in while this one waited.
-            return send_error(&query, &ErrorReply::new(ErrorCode::Busy, "another goal started first", None));
+            return to.refuse(&id, &ErrorReply::new(ErrorCode::Busy, "another goal started first", None));
         }
         *guard = Some(Running { goal_id: goal.goal_id.clone(), cancel: cancel_tx, done: done_rx });
     }
     let goal_id = goal.goal_id.clone();
-    send_reply(&query, &SkillReply::Accepted { v: PROTOCOL_VERSION, goal_id: goal_id.clone() });
+    to.reply(&SkillReply::Accepted { v: PROTOCOL_VERSION, goal_id: goal_id.clone() });
     let started = Instant::now();
-    // Feedback goes out from the skill's task as it is sent (the context replies on the
-    // query); the result follows once the run, and with it the context, has ended.
-    let result = tokio::spawn(async move { skill.run(goal, ctx).await }).await;
+    // Feedback goes out from this task as the skill sends it (the context replies to the
+    // client); the result follows once the run, and with it the context, has ended. The
+    // run stays in this task (no hand-over to another: one thread wake-up less before
+    // the first feedback), a panic in it still ends the goal with a result.
+    let result = CatchUnwind(Box::pin(skill.run(goal, ctx))).await;
     let result = result.unwrap_or_else(|e| {
         SkillResult::failed(
             &goal_id,
@@ -276,8 +341,35 @@ async fn serve_goal(query: Query, skill: Arc<dyn Skill>, running: Arc<Mutex<Opti
     // Free the server before the result goes out: a client may send its next goal the
     // moment it reads the result.
     let _ = done_tx.send(true);
-    send_reply(&query, &SkillReply::Result { v: PROTOCOL_VERSION, result });
-    drop(query);
+    to.reply(&SkillReply::Result { v: PROTOCOL_VERSION, result });
+    // Dropping the last handle on a query closes it.
+    drop(to);
+}
+
+/// Polls a future in the calling task, turning a panic inside it into an error with the
+/// panic's message (what `tokio::spawn` and its `JoinError` give, without handing the
+/// future to another task). Written here because the one crate that has it (`futures`'
+/// `catch_unwind`) is not otherwise a dependency.
+struct CatchUnwind<F>(Pin<Box<F>>);
+
+impl<F: Future> Future for CatchUnwind<F> {
+    type Output = Result<F::Output, String>;
+
+    fn poll(mut self: Pin<&mut Self>, cx: &mut std::task::Context<'_>) -> Poll<Self::Output> {
+        let inner = self.0.as_mut();
+        match std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| inner.poll(cx))) {
+            Ok(Poll::Ready(out)) => Poll::Ready(Ok(out)),
+            Ok(Poll::Pending) => Poll::Pending,
+            Err(panic) => {
+                let what = panic
+                    .downcast_ref::<&str>()
+                    .map(|s| (*s).to_owned())
+                    .or_else(|| panic.downcast_ref::<String>().cloned())
+                    .unwrap_or_else(|| "a panic".into());
+                Poll::Ready(Err(format!("panicked: {what}")))
+            }
+        }
+    }
 }
 
 /// What a goal streams back.
@@ -296,6 +388,84 @@ pub struct SkillClient {
     /// The skill's liveliness, watched from the first goal on (one subscription for the
     /// client's life, so that a goal costs no liveliness round trip).
     liveness: Arc<tokio::sync::OnceCell<Arc<Liveness>>>,
+    /// The put form's publisher and reply subscriber, declared at the first goal.
+    puts: Arc<tokio::sync::OnceCell<Arc<PutForm>>>,
+    /// Send every goal as a query, even to a skill that takes puts.
+    query_only: bool,
+}
+
+/// What a reply subscriber hands a goal in flight: a reply, or one it could not read.
+type Incoming = Result<SkillReply, CodecError>;
+
+/// The goals in flight of one client on the put form, by goal id.
+type InFlight = Arc<Mutex<HashMap<String, mpsc::UnboundedSender<Incoming>>>>;
+
+/// One client's side of the put form: its goal publisher (`goals/<client>`), its
+/// reply subscriber (`replies/<client>`) and the goals waiting for replies.
+struct PutForm {
+    publisher: zenoh::pubsub::Publisher<'static>,
+    _replies: zenoh::pubsub::Subscriber<()>,
+    in_flight: InFlight,
+}
+
+impl std::fmt::Debug for PutForm {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("PutForm").field("goals", &self.publisher.key_expr().as_str()).finish()
+    }
+}
+
+/// Tells apart the clients of one process that share a session.
+static CLIENT_COUNTER: AtomicU64 = AtomicU64::new(0);
+
+impl PutForm {
+    async fn declare(session: &Session, keys: &KeySpace, skill: &str) -> Result<Self, zenoh::Error> {
+        let client = format!("{}-{}", session.zid(), CLIENT_COUNTER.fetch_add(1, Ordering::Relaxed));
+        let in_flight: InFlight = Arc::default();
+        let routes = in_flight.clone();
+        let replies = session
+            .declare_subscriber(keys.skill_replies(skill, &client))
+            .callback(move |sample| {
+                let bytes = sample.payload().to_bytes();
+                let incoming = codec::decode_json::<SkillReply>(&bytes);
+                let Ok(routes) = routes.lock() else { return };
+                match incoming {
+                    Ok(reply) => match routes.get(reply_goal_id(&reply)) {
+                        Some(tx) => {
+                            let _ = tx.send(Ok(reply));
+                        }
+                        None => tracing::debug!(goal_id = reply_goal_id(&reply), "reply to no goal in flight"),
+                    },
+                    // Unreadable: every goal in flight hears of it (each its own copy of
+                    // the error) rather than wait.
+                    Err(_) => {
+                        for tx in routes.values() {
+                            let _ = tx.send(codec::decode_json::<SkillReply>(&bytes));
+                        }
+                    }
+                }
+            })
+            .await?;
+        let publisher = session
+            .declare_publisher(keys.skill_goal_put(skill, &client))
+            .express(true)
+            .congestion_control(CongestionControl::Block)
+            .await?;
+        Ok(Self { publisher, _replies: replies, in_flight })
+    }
+}
+
+fn reply_goal_id(reply: &SkillReply) -> &str {
+    match reply {
+        SkillReply::Refused { goal_id, .. } | SkillReply::Accepted { goal_id, .. } => goal_id,
+        SkillReply::Feedback { feedback, .. } => &feedback.goal_id,
+        SkillReply::Result { result, .. } => &result.goal_id,
+    }
+}
+
+/// Where a goal's replies come from.
+enum Replies {
+    Query(zenoh::handlers::FifoChannelHandler<zenoh::query::Reply>),
+    Put { rx: mpsc::UnboundedReceiver<Incoming>, deadline: tokio::time::Instant, in_flight: InFlight },
 }
 
 /// Whether the skill's liveliness token is there, kept current by a subscriber.
@@ -331,11 +501,21 @@ pub struct GoalHandle {
     session: Session,
     cancel_key: String,
     skill: String,
-    replies: zenoh::handlers::FifoChannelHandler<zenoh::query::Reply>,
+    replies: Replies,
     alive: watch::Receiver<bool>,
     /// Keeps the liveliness subscription while the goal runs.
     _liveness: Arc<Liveness>,
     finished: bool,
+}
+
+impl Drop for GoalHandle {
+    fn drop(&mut self) {
+        if let Replies::Put { in_flight, .. } = &self.replies {
+            if let Ok(mut m) = in_flight.lock() {
+                m.remove(&self.goal_id);
+            }
+        }
+    }
 }
 
 impl std::fmt::Debug for GoalHandle {
@@ -346,7 +526,21 @@ impl std::fmt::Debug for GoalHandle {
 
 impl SkillClient {
     pub fn new(session: Session, keys: KeySpace, name: &str) -> Self {
-        Self { session, keys, name: name.into(), liveness: Arc::new(tokio::sync::OnceCell::new()) }
+        Self {
+            session,
+            keys,
+            name: name.into(),
+            liveness: Arc::new(tokio::sync::OnceCell::new()),
+            puts: Arc::new(tokio::sync::OnceCell::new()),
+            query_only: false,
+        }
+    }
+
+    /// The same client, sending every goal in the query form (to compare the forms, or
+    /// to reach a skill through a router that does not forward puts).
+    pub fn query_form_only(mut self) -> Self {
+        self.query_only = true;
+        self
     }
 
     /// Waits for the skill's liveliness token.
@@ -373,14 +567,49 @@ impl SkillClient {
         }
         alive.mark_unchanged();
         let timeout = Duration::from_secs_f64(goal.limits.max_duration_s.clamp(1.0, 86_400.0) + 30.0);
-        let replies = self
-            .session
-            .get(self.keys.skill_goal(&self.name))
-            .payload(codec::encode_json(goal))
-            .consolidation(ConsolidationMode::None)
-            .timeout(timeout)
-            .await
-            .map_err(zerr)?;
+        // The put form when the skill subscribes to it (the subscription is known
+        // locally: the skill declares it before its liveliness token), else the query.
+        let puts = match self.query_only {
+            true => None,
+            false => Some(
+                self.puts
+                    .get_or_try_init(|| async {
+                        PutForm::declare(&self.session, &self.keys, &self.name).await.map(Arc::new)
+                    })
+                    .await
+                    .map_err(zerr)?,
+            ),
+        };
+        let puts = match puts {
+            Some(p) if p.publisher.matching_status().await.map_err(zerr)?.matching() => Some(p),
+            _ => None,
+        };
+        let replies = if let Some(puts) = puts {
+            let (tx, rx) = mpsc::unbounded_channel();
+            if let Ok(mut m) = puts.in_flight.lock() {
+                m.insert(goal.goal_id.clone(), tx);
+            }
+            let replies =
+                Replies::Put { rx, deadline: tokio::time::Instant::now() + timeout, in_flight: puts.in_flight.clone() };
+            if let Err(e) = puts.publisher.put(codec::encode_json(goal)).await {
+                if let Ok(mut m) = puts.in_flight.lock() {
+                    m.remove(&goal.goal_id);
+                }
+                return Err(zerr(e));
+            }
+            replies
+        } else {
+            Replies::Query(
+                self.session
+                    .get(self.keys.skill_goal(&self.name))
+                    .payload(codec::encode_json(goal))
+                    .consolidation(ConsolidationMode::None)
+                    .express(true)
+                    .timeout(timeout)
+                    .await
+                    .map_err(zerr)?,
+            )
+        };
         let mut handle = GoalHandle {
             goal_id: goal.goal_id.clone(),
             session: self.session.clone(),
@@ -418,19 +647,38 @@ impl SkillClient {
 }
 
 impl GoalHandle {
+    /// The next reply of either form; `None` when the stream ended (the query closed,
+    /// or the put form's deadline passed) without one.
+    async fn recv(replies: &mut Replies) -> Result<Option<SkillReply>, SkillError> {
+        let reply = match replies {
+            Replies::Query(handler) => {
+                let Ok(reply) = handler.recv_async().await else { return Ok(None) };
+                match reply.into_result() {
+                    Ok(sample) => codec::decode_json::<SkillReply>(&sample.payload().to_bytes()),
+                    Err(err) => {
+                        return match codec::decode_json::<ErrorReply>(&err.payload().to_bytes()) {
+                            Ok(e) => Err(SkillError::Refused(e)),
+                            Err(e) => Err(SkillError::Decode(e)),
+                        };
+                    }
+                }
+            }
+            Replies::Put { rx, deadline, .. } => match tokio::time::timeout_at(*deadline, rx.recv()).await {
+                Ok(Some(incoming)) => incoming,
+                Ok(None) | Err(_) => return Ok(None),
+            },
+        };
+        match reply {
+            Ok(SkillReply::Refused { v, error, .. }) => Err(SkillError::Refused(ErrorReply { v, error })),
+            Ok(reply) => Ok(Some(reply)),
+            Err(e) => Err(SkillError::Decode(e)),
+        }
+    }
+
     async fn next_reply(&mut self) -> Result<Option<SkillReply>, SkillError> {
         loop {
             tokio::select! {
-                reply = self.replies.recv_async() => {
-                    let Ok(reply) = reply else { return Ok(None) };
-                    return match reply.into_result() {
-                        Ok(sample) => codec::decode_json::<SkillReply>(&sample.payload().to_bytes()).map(Some).map_err(SkillError::Decode),
-                        Err(err) => match codec::decode_json::<ErrorReply>(&err.payload().to_bytes()) {
-                            Ok(e) => Err(SkillError::Refused(e)),
-                            Err(e) => Err(SkillError::Decode(e)),
-                        },
-                    };
-                }
+                reply = Self::recv(&mut self.replies) => return reply,
                 changed = self.alive.changed() => {
                     match changed {
                         Ok(()) if !*self.alive.borrow_and_update() => {
@@ -456,6 +704,8 @@ impl GoalHandle {
                 Ok(GoalEvent::Result(result))
             }
             Some(SkillReply::Accepted { .. }) => Box::pin(self.next()).await,
+            // `recv` turns a refusal into an error.
+            Some(SkillReply::Refused { v, error, .. }) => Err(SkillError::Refused(ErrorReply { v, error })),
             None => Err(SkillError::Lost {
                 skill: self.skill.clone(),
                 detail: "the reply stream ended without a result".into(),
@@ -481,3 +731,7 @@ impl GoalHandle {
         }
     }
 }
+
+#[cfg(test)]
+#[path = "skill_tests.rs"]
+mod tests;

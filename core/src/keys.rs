@@ -71,6 +71,19 @@ impl KeySpace {
     pub fn skill_cancel(&self, skill: &str) -> String {
         format!("{}/skill/{skill}/cancel", self.ns)
     }
+    /// Where client `client` puts its goals (the skill subscribes to every client's:
+    /// [`Self::skill_goal_puts`]).
+    pub fn skill_goal_put(&self, skill: &str, client: &str) -> String {
+        format!("{}/skill/{skill}/goals/{client}", self.ns)
+    }
+    /// Every client's goal puts: `<ns>/skill/<name>/goals/*`.
+    pub fn skill_goal_puts(&self, skill: &str) -> String {
+        format!("{}/skill/{skill}/goals/*", self.ns)
+    }
+    /// Where the skill puts the replies to client `client`'s goals.
+    pub fn skill_replies(&self, skill: &str, client: &str) -> String {
+        format!("{}/skill/{skill}/replies/{client}", self.ns)
+    }
     pub fn tracker_reinit(&self, tracker: &str) -> String {
         format!("{}/tracker/{tracker}/reinit", self.ns)
     }

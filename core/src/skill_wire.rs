@@ -211,10 +211,17 @@ impl SkillResult {
     }
 }
 
-/// One reply on the goal query: accepted first, then feedback, then one result.
+/// One reply to a goal: accepted first, then feedback, then one result; or a single
+/// `refused` (only on the put form: the query form refuses with an error reply).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "type", rename_all = "snake_case")]
 pub enum SkillReply {
+    Refused {
+        v: u32,
+        /// The goal's id; empty when the goal could not be read.
+        goal_id: String,
+        error: crate::wire::ErrorBody,
+    },
     Accepted {
         v: u32,
         goal_id: String,
@@ -234,7 +241,10 @@ pub enum SkillReply {
 impl SkillReply {
     pub fn version(&self) -> u32 {
         match self {
-            SkillReply::Accepted { v, .. } | SkillReply::Feedback { v, .. } | SkillReply::Result { v, .. } => *v,
+            SkillReply::Refused { v, .. }
+            | SkillReply::Accepted { v, .. }
+            | SkillReply::Feedback { v, .. }
+            | SkillReply::Result { v, .. } => *v,
         }
     }
 }

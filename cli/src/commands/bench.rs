@@ -103,6 +103,8 @@ pub fn skill_rtt(args: SkillRttArgs) -> Result<()> {
         let _server = SkillServer::start(&server_session, &keys, "echo", std::sync::Arc::new(EchoSkill)).await?;
         let client = SkillClient::new(client_session.clone(), keys, "echo");
         client.wait_alive(std::time::Duration::from_secs(10)).await?;
+        // Both goal forms, the put form (what the client uses) last.
+        for (form, client) in [("query form", client.clone().query_form_only()), ("put form", client)] {
         let mut ms = Vec::with_capacity(args.goals);
         for i in 0..args.goals + 20 {
             let goal = SkillGoal {
@@ -133,11 +135,13 @@ pub fn skill_rtt(args: SkillRttArgs) -> Result<()> {
         ms.sort_by(f64::total_cmp);
         let at = |q: f64| ms[((ms.len() - 1) as f64 * q).round() as usize];
         println!(
-            "skill goal -> first feedback over loopback TCP (two sessions, echo skill, no world execute), {} goals: p50 {:.3} ms, p99 {:.3} ms (goal: p50 at most 0.15 ms, under half of benchmarks/ws_echo.py)",
+            "skill goal -> first feedback over loopback TCP ({form}; two sessions, echo skill, no world execute), {} goals: p50 {:.3} ms, p99 {:.3} ms",
             ms.len(),
             at(0.5),
             at(0.99)
         );
+        }
+        println!("(goal for the put form: p50 at most 0.15 ms, under half of benchmarks/ws_echo.py)");
         client_session.close().await.map_err(|e| anyhow::anyhow!("{e}"))?;
         server_session.close().await.map_err(|e| anyhow::anyhow!("{e}"))?;
         Ok(())
