@@ -7,8 +7,12 @@
 //! events, step outcomes, notes). It talks to no one: the orchestrator feeds it, the
 //! planners read context frames from it, and at episode end it is written under the run
 //! directory ([`EpisodeMemory::save`]) and can be read back ([`EpisodeMemory::load`]).
-//! With a [`MemorySink`] attached (the rerun recorder of `gam-rerun`, for one),
-//! everything it sees also goes to that sink.
+//!
+//! The executor feeds it through an [`EpisodeStream`]: one typed stream of
+//! [`EpisodeEvent`]s (step started, selection judged, tracker reinit, skill feedback,
+//! outcome, keyframe, event applied, ...) that the memory and every
+//! [`EpisodeSubscriber`] (the rerun recorder of `gam-rerun`, the run's trace) take in
+//! the same order.
 //!
 //! # Keyframe budget
 //!
@@ -56,15 +60,15 @@
 #![warn(missing_docs)]
 
 mod entry;
+mod event;
 mod persist;
-
-use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
 
 use gam_core::wire::{Frame, RobotState};
 
 pub use entry::{ContextRef, Entry, PlannerRequestRecord, RecordedEntry};
+pub use event::{EpisodeEvent, EpisodeStream, EpisodeSubscriber, SinkReport};
 pub use persist::{
     depth_from_mm, depth_to_mm, sanitize_label, EpisodeRecord, KeyframeInfo, EPISODE_FILE, FORMAT_VERSION,
     KEYFRAMES_DIR,
@@ -186,32 +190,6 @@ impl MemoryConfig {
     }
 }
 
-/// Where an episode's memory also sends what it sees, as it sees it (a recording, a
-/// live viewer). Calls must not block for long: a sink that is slow or gone drops data
-/// rather than stall the episode, and says so in [`MemorySink::close`].
-pub trait MemorySink: Send + Sync + std::fmt::Debug {
-    /// An entry, stamped with the memory's clock (a skill feedback still carries its
-    /// object clouds here; the memory itself drops them).
-    fn entry(&self, stamp_s: f64, entry: &Entry);
-    /// A keyframe as it is added.
-    fn keyframe(&self, label: &str, frame: &Frame, state: &RobotState);
-    /// A frame that is not a keyframe (a planner's frame, a frame after a skill chunk).
-    fn frame(&self, frame: Frame, with_depth: bool);
-    /// A robot state.
-    fn state(&self, state: &RobotState);
-    /// Flushes and stops; an error when the sink died before.
-    fn close(&self) -> Result<SinkReport, String>;
-}
-
-/// What a closed [`MemorySink`] reports.
-#[derive(Debug, Clone, Default, PartialEq)]
-pub struct SinkReport {
-    /// Writes the sink could not carry out (the first is in `first_error`).
-    pub failed_writes: usize,
-    /// The first failed write.
-    pub first_error: Option<String>,
-}
-
 /// The memory of one episode: keyframes under a budget and an ordered log of entries.
 #[derive(Debug, Clone)]
 pub struct EpisodeMemory {
@@ -223,8 +201,6 @@ pub struct EpisodeMemory {
     entries: Vec<RecordedEntry>,
     next_seq: u64,
     stamp_s: f64,
-    /// Where everything seen also goes (a rerun recording, say), when attached.
-    recorder: Option<Arc<dyn MemorySink>>,
 }
 
 impl EpisodeMemory {
@@ -238,34 +214,7 @@ impl EpisodeMemory {
             entries: Vec::new(),
             next_seq: 0,
             stamp_s: 0.0,
-            recorder: None,
         }
-    }
-
-    /// Sends everything the memory sees from now on to `sink` as well: entries,
-    /// keyframes, robot states and [`Self::observe_frame`] frames.
-    pub fn attach_sink(&mut self, sink: Arc<dyn MemorySink>) {
-        self.recorder = Some(sink);
-    }
-
-    /// Whether a sink is attached.
-    pub fn is_recording(&self) -> bool {
-        self.recorder.is_some()
-    }
-
-    /// A camera frame that is not a keyframe (a planner's frame, a frame after a skill
-    /// chunk): the memory keeps nothing of it; an attached recorder logs it, with its
-    /// depth when `with_depth`.
-    pub fn observe_frame(&mut self, frame: Frame, with_depth: bool) {
-        if let Some(r) = &self.recorder {
-            r.frame(frame, with_depth);
-        }
-    }
-
-    /// Detaches the sink and closes it (a recording flushes its file and stops its
-    /// writer). `None` when no sink was attached.
-    pub fn finish_recording(&mut self) -> Option<Result<SinkReport, String>> {
-        self.recorder.take().map(|r| r.close())
     }
 
     /// The episode's id.
@@ -286,9 +235,6 @@ impl EpisodeMemory {
     /// Notes a robot state: later entries are stamped with its stamp.
     pub fn observe_state(&mut self, state: &RobotState) {
         self.stamp_s = state.stamp_s;
-        if let Some(r) = &self.recorder {
-            r.state(state);
-        }
     }
 
     /// Adds a keyframe (evicting older ones as the budget requires, see the crate docs),
@@ -298,9 +244,6 @@ impl EpisodeMemory {
         let index = self.next_keyframe_index;
         self.next_keyframe_index += 1;
         self.stamp_s = state.stamp_s;
-        if let Some(r) = &self.recorder {
-            r.keyframe(label, &frame, &state);
-        }
         self.make_room_for_one();
         let step = step.map(str::to_string);
         self.keyframes.push(Keyframe {
@@ -335,17 +278,11 @@ impl EpisodeMemory {
 
     /// Appends an entry with the next `seq` and the current stamp. A skill feedback
     /// first advances the stamp to its state's; with `keep_feedback` off it is then dropped.
-    ///
-    /// An attached recorder gets every entry; the object clouds of a feedback go only
-    /// to it (they are not kept in the memory).
+    /// The object clouds of a feedback are not kept (a recording gets them from the
+    /// [`EpisodeStream`]).
     pub fn record(&mut self, mut entry: Entry) {
-        if let Entry::SkillFeedback { feedback, .. } = &entry {
-            self.stamp_s = feedback.state.stamp_s;
-        }
-        if let Some(r) = &self.recorder {
-            r.entry(self.stamp_s, &entry);
-        }
         if let Entry::SkillFeedback { feedback, .. } = &mut entry {
+            self.stamp_s = feedback.state.stamp_s;
             feedback.clouds.clear();
             if !self.config.keep_feedback {
                 return;

@@ -418,7 +418,6 @@ impl EpisodeMemory {
             entries: file.entries,
             next_seq,
             stamp_s: file.stamp_s,
-            recorder: None,
         })
     }
 }

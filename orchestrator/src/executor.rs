@@ -7,7 +7,6 @@
 //! goal and follow its feedback, score the step with the evaluator, record a keyframe.
 //! It talks to the world, the skill and the tracker only over zenoh.
 
-use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use gam_bus as bus;
@@ -18,7 +17,9 @@ use gam_core::skill_wire::{
     FailureCause, FrameRef, LabelledPoint, Outcome, SkillGoal, SkillLimits, SkillTarget, TrackerAck, TrackerReinit,
 };
 use gam_core::wire::PROTOCOL_VERSION;
-use gam_memory::{ContextRef, Entry, EpisodeMemory, MemorySink, PlannerRequestRecord};
+use gam_memory::{
+    ContextRef, Entry, EpisodeEvent, EpisodeMemory, EpisodeStream, EpisodeSubscriber, PlannerRequestRecord,
+};
 use gam_planners::{ContextFrame, Planner, SelectRequest};
 use gam_scenarios::{Context, EventTime, OnFailure, Step, Trial};
 
@@ -43,9 +44,9 @@ pub struct Components {
     pub recording: Option<SinkStarter>,
 }
 
-/// Starts the memory sink of one episode (its recording), given the episode id;
-/// `Ok(None)` records nothing, an error ends the episode before it starts.
-pub type SinkStarter = Box<dyn Fn(&str) -> Result<Option<Arc<dyn MemorySink>>, String> + Send + Sync>;
+/// Starts the recording of one episode (a subscriber to its event stream), given the
+/// episode id; `Ok(None)` records nothing, an error ends the episode before it starts.
+pub type SinkStarter = Box<dyn Fn(&str) -> Result<Option<Box<dyn EpisodeSubscriber>>, String> + Send + Sync>;
 
 impl std::fmt::Debug for Components {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -76,6 +77,50 @@ pub trait Trace: Send {
     fn line(&mut self, text: &str);
 }
 
+/// The trace as a subscriber of the episode's events: the lines `gam run` prints.
+struct TraceLines<'t> {
+    trace: &'t mut dyn Trace,
+    planner: String,
+}
+
+impl std::fmt::Debug for TraceLines<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("TraceLines").field("planner", &self.planner).finish()
+    }
+}
+
+impl EpisodeSubscriber for TraceLines<'_> {
+    fn event(&mut self, _stamp_s: f64, event: &EpisodeEvent) {
+        if let Some(line) = trace_line(event, &self.planner) {
+            self.trace.line(&line);
+        }
+    }
+}
+
+/// The trace line of an event, if it has one.
+fn trace_line(event: &EpisodeEvent, planner: &str) -> Option<String> {
+    let cause = |c: &Option<String>| c.as_ref().map(|c| format!(" ({c})")).unwrap_or_default();
+    Some(match event {
+        EpisodeEvent::StepSkipped { step, reason } => format!("step {step}: skipped ({reason})"),
+        EpisodeEvent::SelectionWrong { step, role, why } => format!("step {step}: selection of {role} is wrong: {why}"),
+        EpisodeEvent::Notice(text) => text.clone(),
+        EpisodeEvent::Logged(Entry::PlannerAnswer { step, answer, .. }) => {
+            format!("step {step}: planner {planner}: {}", answer.raw)
+        }
+        EpisodeEvent::Logged(Entry::SkillResult { step, result }) => format!(
+            "step {step}: skill {:?}{} after {} chunks",
+            result.outcome,
+            result.cause.map(|c| format!(" ({})", c.as_str())).unwrap_or_default(),
+            result.chunks
+        ),
+        EpisodeEvent::Logged(Entry::StepOutcome { step, completed: true, .. }) => format!("step {step}: completed"),
+        EpisodeEvent::Logged(Entry::StepOutcome { step, completed: false, cause: c, .. }) => {
+            format!("step {step}: not completed{}", cause(c))
+        }
+        _ => return None,
+    })
+}
+
 /// Discards the trace.
 #[derive(Debug)]
 pub struct NoTrace;
@@ -99,12 +144,12 @@ async fn apply_events(
     c: &Components,
     trial: &Trial,
     when: &EventTime,
-    memory: &mut EpisodeMemory,
+    stream: &mut EpisodeStream<'_>,
     at: &str,
 ) -> Result<(), EpisodeError> {
     for e in trial.events.iter().filter(|e| &e.when == when) {
         c.evaluator.perform(&c.world, &e.event).await.map_err(|e| EpisodeError::Evaluator(e.to_string()))?;
-        memory.record(Entry::Event { event: e.event.clone(), at: at.into() });
+        stream.log(Entry::Event { event: e.event.clone(), at: at.into() });
     }
     Ok(())
 }
@@ -112,15 +157,19 @@ async fn apply_events(
 /// Runs one episode of `trial`.
 pub async fn run_episode(trial: &Trial, c: &mut Components, trace: &mut dyn Trace) -> Result<EpisodeRun, EpisodeError> {
     let episode_id = crate::episode::episode_id(&trial.task, trial.variant, trial.trial);
-    let mut memory = EpisodeMemory::new(&episode_id, gam_memory::MemoryConfig::default());
+    let mut stream = EpisodeStream::new(EpisodeMemory::new(&episode_id, gam_memory::MemoryConfig::default()));
+    let mut recording = false;
     if let Some(start) = &c.recording {
         if let Some(sink) = start(&episode_id).map_err(EpisodeError::Recording)? {
-            memory.attach_sink(sink);
+            stream.subscribe(sink);
+            recording = true;
         }
     }
-    let result = run_episode_in(trial, c, trace, &episode_id, &mut memory).await;
+    stream.subscribe(Box::new(TraceLines { trace: &mut *trace, planner: c.planner.name() }));
+    let result = run_episode_in(trial, c, &episode_id, &mut stream).await;
     // The recording is finished whatever happened, so that what was logged is kept.
-    if let Some(done) = memory.finish_recording() {
+    let (mut memory, reports) = stream.finish();
+    if let Some(done) = reports.into_iter().next().filter(|_| recording) {
         match done {
             Ok(report) => {
                 if let Some(e) = &report.first_error {
@@ -140,21 +189,25 @@ pub async fn run_episode(trial: &Trial, c: &mut Components, trace: &mut dyn Trac
 async fn run_episode_in(
     trial: &Trial,
     c: &mut Components,
-    trace: &mut dyn Trace,
     episode_id: &str,
-    memory: &mut EpisodeMemory,
+    stream: &mut EpisodeStream<'_>,
 ) -> Result<EpisodeLine, EpisodeError> {
     let episode_id = episode_id.to_owned();
     let reset = c.world.reset(&trial.scene, trial.seed).await?;
-    memory.observe_state(&reset.state);
+    stream.emit(EpisodeEvent::State(reset.state.clone()));
     let with_instance = wants_instance_ids(c);
     let frame = c.world.frame(with_instance).await?;
-    memory.add_keyframe("start", None, frame, reset.state.clone());
+    stream.emit(EpisodeEvent::Keyframe {
+        label: gam_memory::labels::START.into(),
+        step: None,
+        frame,
+        state: reset.state,
+    });
     c.evaluator.begin_episode(&c.world).await.map_err(|e| EpisodeError::Evaluator(e.to_string()))?;
     if let Err(e) = c.planner.begin_episode(&gam_planners::EpisodeInfo { id: episode_id.clone() }).await {
-        trace.line(&format!("planner: {e}"));
+        stream.emit(EpisodeEvent::Notice(format!("planner: {e}")));
     }
-    apply_events(c, trial, &EventTime::AfterStart, memory, "start").await?;
+    apply_events(c, trial, &EventTime::AfterStart, stream, "start").await?;
     let objects = trial.object_descriptions();
     let mut lines: Vec<StepLine> = Vec::new();
     let mut done_steps: Vec<(String, bool)> = Vec::new();
@@ -170,15 +223,14 @@ async fn run_episode_in(
                     attempts: 0,
                 });
             }
-            trace.line(&format!(
-                "step {}: skipped ({})",
-                step.id,
-                if aborted { "episode aborted" } else { "a dependency failed" }
-            ));
+            stream.emit(EpisodeEvent::StepSkipped {
+                step: step.id.clone(),
+                reason: if aborted { "episode aborted" } else { "a dependency failed" }.into(),
+            });
             done_steps.push((step.id.clone(), false));
             continue;
         }
-        apply_events(c, trial, &EventTime::BeforeStep(step.id.clone()), memory, &format!("before:{}", step.id)).await?;
+        apply_events(c, trial, &EventTime::BeforeStep(step.id.clone()), stream, &format!("before:{}", step.id)).await?;
         let mut all_ok = true;
         let mut planner_said_none = false;
         for k in 0..step.scored_count() {
@@ -192,19 +244,14 @@ async fn run_episode_in(
                     .map_err(|e| EpisodeError::Evaluator(e.to_string()))?;
                 (ok.0, ok.1.or(Some(StepCause::PlannerNone)), 0)
             } else {
-                let r = run_step(trial, step, &id, k, c, memory, &objects, trace).await?;
+                let r = run_step(trial, step, &id, k, c, stream, &objects).await?;
                 if r.1 == Some(StepCause::PlannerNone) && step.repeat_max.is_some() {
                     planner_said_none = true;
                 }
                 r
             };
             let completed = completed && cause.is_none();
-            trace.line(&format!(
-                "step {id}: {}{}",
-                if completed { "completed" } else { "not completed" },
-                cause.map(|c| format!(" ({})", c.as_str())).unwrap_or_default()
-            ));
-            memory.record(Entry::StepOutcome {
+            stream.log(Entry::StepOutcome {
                 step: id.clone(),
                 completed,
                 cause: cause.map(|c| c.as_str().to_owned()),
@@ -212,7 +259,12 @@ async fn run_episode_in(
             });
             let state = c.world.state().await?;
             let frame = c.world.frame(with_instance).await?;
-            memory.add_keyframe(&gam_memory::labels::step_end(&id), Some(&step.id), frame, state);
+            stream.emit(EpisodeEvent::Keyframe {
+                label: gam_memory::labels::step_end(&id),
+                step: Some(step.id.clone()),
+                frame,
+                state,
+            });
             all_ok &= completed;
             lines.push(StepLine {
                 id,
@@ -295,26 +347,26 @@ fn scored_id(step: &Step, k: u32) -> String {
 }
 
 /// One scored step: select, reinit, skill (with retries), evaluate.
-#[allow(clippy::too_many_arguments)]
 async fn run_step(
     trial: &Trial,
     step: &Step,
     id: &str,
     iteration: u32,
     c: &mut Components,
-    memory: &mut EpisodeMemory,
+    stream: &mut EpisodeStream<'_>,
     objects: &[ObjectDescription],
-    trace: &mut dyn Trace,
 ) -> Result<(bool, Option<StepCause>, u32), EpisodeError> {
     let mut attempts = 0;
     let mut last_cause = None;
     while attempts < step.attempts {
         attempts += 1;
+        stream.emit(EpisodeEvent::StepStarted { step: id.into(), attempt: attempts });
         observe_pose(c).await?;
         let frame = c.world.frame(wants_instance_ids(c)).await?;
-        if memory.is_recording() {
-            memory.observe_frame(frame.clone(), true);
+        if stream.wants_frames() {
+            stream.emit(EpisodeEvent::Frame { frame: frame.clone(), with_depth: true });
         }
+        let memory = stream.memory();
         let context: Vec<gam_memory::Keyframe> = match step.context {
             Context::None => Vec::new(),
             Context::FirstKeyframe => memory.first_keyframe().into_iter().cloned().collect(),
@@ -340,27 +392,26 @@ async fn run_step(
             frame_seq: frame.header.seq,
             queries: step.targets.clone(),
         };
-        memory.record(Entry::PlannerRequest { step: id.into(), request: recorded });
+        stream.log(Entry::PlannerRequest { step: id.into(), request: recorded });
         let t = Instant::now();
         let selected = c.planner.select(&request).await;
         for exchange in c.planner.take_transcript() {
             let latency_ms = exchange.get("latency_ms").and_then(serde_json::Value::as_f64);
-            memory.record(Entry::PlannerExchange { step: id.into(), exchange, latency_ms });
+            stream.log(Entry::PlannerExchange { step: id.into(), exchange, latency_ms });
         }
         let answer: SelectAnswer = match selected {
             Ok(a) => a,
             Err(e) => {
-                memory.note(format!("planner failed on {id}: {e}"));
+                stream.note(format!("planner failed on {id}: {e}"));
                 last_cause = Some(StepCause::PlannerFailed);
                 continue;
             }
         };
-        memory.record(Entry::PlannerAnswer {
+        stream.log(Entry::PlannerAnswer {
             step: id.into(),
             answer: answer.clone(),
             latency_ms: t.elapsed().as_secs_f64() * 1e3,
         });
-        trace.line(&format!("step {id}: planner {}: {}", c.planner.name(), answer.raw));
         if answer.selections.iter().any(|s| s.none || s.points.is_empty()) {
             return Ok((false, Some(StepCause::PlannerNone), attempts));
         }
@@ -370,13 +421,12 @@ async fn run_step(
             Ok(verdicts) => {
                 for (role, verdict) in verdicts {
                     if let Some(why) = verdict {
-                        memory.note(format!("selection check on {id}: {role}: wrong: {why}"));
-                        trace.line(&format!("step {id}: selection of {role} is wrong: {why}"));
                         wrong.get_or_insert(format!("{role}: {why}"));
+                        stream.emit(EpisodeEvent::SelectionWrong { step: id.into(), role, why });
                     }
                 }
             }
-            Err(e) => memory.note(format!("selection check on {id} failed: {e}")),
+            Err(e) => stream.note(format!("selection check on {id} failed: {e}")),
         }
         // Reinitialise the skill's tracker with the selected points.
         let points: Vec<LabelledPoint> = answer
@@ -391,14 +441,14 @@ async fn run_step(
         };
         let key = c.world.keys().tracker_reinit(&c.tracker);
         match bus::query_json::<_, TrackerAck>(c.world.session(), &key, &reinit, Duration::from_secs(10)).await {
-            Ok(ack) => memory.record(Entry::TrackerReinit {
+            Ok(ack) => stream.log(Entry::TrackerReinit {
                 step: id.into(),
                 tracker: ack.tracker,
                 points,
                 frame_seq: ack.frame_seq,
             }),
             Err(e) => {
-                memory.note(format!("tracker reinit failed on {id}: {e}"));
+                stream.note(format!("tracker reinit failed on {id}: {e}"));
                 return Ok((
                     false,
                     Some(if matches!(e, bus::BusError::NoReply { .. }) {
@@ -412,7 +462,7 @@ async fn run_step(
         }
         let goal = SkillGoal {
             v: PROTOCOL_VERSION,
-            goal_id: format!("{}-{id}-{attempts}", memory.episode_id()),
+            goal_id: format!("{}-{id}-{attempts}", stream.memory().episode_id()),
             operation: step.operation.clone(),
             targets: answer
                 .selections
@@ -427,9 +477,9 @@ async fn run_step(
                 .collect(),
             limits: SkillLimits { max_chunks: 60, max_duration_s: step.time_limit_s },
             preempt: false,
-            report_clouds: memory.is_recording(),
+            report_clouds: stream.wants_frames(),
         };
-        memory.record(Entry::SkillGoal { step: id.into(), goal: goal.clone() });
+        stream.log(Entry::SkillGoal { step: id.into(), goal: goal.clone() });
         let mut unseen_roles: Vec<String> = Vec::new();
         let result = match c.skill.send(&goal).await {
             Ok(mut handle) => loop {
@@ -441,13 +491,13 @@ async fn run_step(
                             .filter(|p| !p.visible && !f.prompts.iter().any(|q| q.role == p.role && q.visible))
                             .map(|p| p.role.clone())
                             .collect();
-                        memory.observe_state(&f.state);
-                        memory.record(Entry::SkillFeedback { step: id.into(), feedback: f });
-                        if memory.is_recording() {
+                        stream.emit(EpisodeEvent::State(f.state.clone()));
+                        stream.log(Entry::SkillFeedback { step: id.into(), feedback: f });
+                        if stream.wants_frames() {
                             // The frame after the chunk (the world renders it once per
                             // chunk; the skill's next query gets the same one).
                             match c.world.frame(false).await {
-                                Ok(frame) => memory.observe_frame(frame, false),
+                                Ok(frame) => stream.emit(EpisodeEvent::Frame { frame, with_depth: false }),
                                 Err(e) => tracing::debug!(error = %e, "no frame for the recording"),
                             }
                         }
@@ -462,18 +512,12 @@ async fn run_step(
             Ok(r) => r,
             Err(SkillError::Lost { .. }) => return Ok((false, Some(StepCause::Lost), attempts)),
             Err(e) => {
-                memory.note(format!("skill goal failed on {id}: {e}"));
+                stream.note(format!("skill goal failed on {id}: {e}"));
                 last_cause = Some(StepCause::Internal);
                 continue;
             }
         };
-        memory.record(Entry::SkillResult { step: id.into(), result: result.clone() });
-        trace.line(&format!(
-            "step {id}: skill {:?}{} after {} chunks",
-            result.outcome,
-            result.cause.map(|c| format!(" ({})", c.as_str())).unwrap_or_default(),
-            result.chunks
-        ));
+        stream.log(Entry::SkillResult { step: id.into(), result: result.clone() });
         let (ok, eval_cause) = c
             .evaluator
             .score(&c.world, trial, step, iteration)
@@ -493,4 +537,65 @@ async fn run_step(
         });
     }
     Ok((false, last_cause, attempts))
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used)]
+mod tests {
+    use gam_core::skill_wire::SkillResult;
+
+    use super::*;
+
+    /// Collects the lines.
+    #[derive(Debug, Default)]
+    struct Lines(Vec<String>);
+
+    impl Trace for Lines {
+        fn line(&mut self, text: &str) {
+            self.0.push(text.to_owned());
+        }
+    }
+
+    #[test]
+    fn the_trace_is_a_subscriber_that_prints_what_gam_run_shows() {
+        let mut lines = Lines::default();
+        let mut stream = EpisodeStream::new(EpisodeMemory::new("ep", gam_memory::MemoryConfig::default()));
+        stream.subscribe(Box::new(TraceLines { trace: &mut lines, planner: "vision".into() }));
+        stream.emit(EpisodeEvent::Notice("planner: not ready".into()));
+        stream.emit(EpisodeEvent::StepStarted { step: "a".into(), attempt: 1 });
+        stream.log(Entry::PlannerAnswer {
+            step: "a".into(),
+            answer: SelectAnswer { selections: Vec::new(), raw: "<points/>".into() },
+            latency_ms: 3.0,
+        });
+        stream.emit(EpisodeEvent::SelectionWrong { step: "a".into(), role: "object".into(), why: "a bowl".into() });
+        stream.log(Entry::SkillResult {
+            step: "a".into(),
+            result: SkillResult::failed("g", FailureCause::GraspMissed, "empty", 4, 1.0),
+        });
+        stream.log(Entry::StepOutcome {
+            step: "a".into(),
+            completed: false,
+            cause: Some("planner-wrong".into()),
+            attempts: 1,
+        });
+        stream.emit(EpisodeEvent::StepSkipped { step: "b".into(), reason: "a dependency failed".into() });
+        stream.log(Entry::StepOutcome { step: "c".into(), completed: true, cause: None, attempts: 2 });
+        let (memory, _) = stream.finish();
+        assert_eq!(
+            lines.0,
+            [
+                "planner: not ready",
+                "step a: planner vision: <points/>",
+                "step a: selection of object is wrong: a bowl",
+                "step a: skill Failed (grasp-missed) after 4 chunks",
+                "step a: not completed (planner-wrong)",
+                "step b: skipped (a dependency failed)",
+                "step c: completed",
+            ]
+        );
+        // The memory logged what is its own; notices and step starts are not.
+        let kinds: Vec<&str> = memory.entries().iter().map(|e| e.entry.kind()).collect();
+        assert_eq!(kinds, ["planner_answer", "note", "skill_result", "step_outcome", "step_outcome"]);
+    }
 }

@@ -2,8 +2,10 @@
 //! directories and reports, as a library (the `gam` binary is `gam-cli`).
 //!
 //! It talks to the world, the skill and the trackers only over zenoh (`gam-bus`); it
-//! links neither the simulator nor the skill, nor any recording back end: a recording
-//! is a `gam_memory::MemorySink` handed in through [`executor::Components`].
+//! links neither the simulator nor the skill, nor any recording back end: the executor
+//! emits one typed event stream per episode (`gam_memory::EpisodeStream`), which the
+//! memory, the trace and a recording (a `gam_memory::EpisodeSubscriber` handed in
+//! through [`executor::Components`]) subscribe to.
 
 pub mod episode;
 pub mod evaluator;

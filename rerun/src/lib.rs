@@ -3,10 +3,9 @@
 //! running rerun viewer, and reading such a file back ([`inspect`]).
 //!
 //! A [`Recorder`] is a handle on a writer thread that owns the rerun
-//! `RecordingStream`. It is a `gam_memory::MemorySink`: the memory hands it every entry,
-//! keyframe, robot state and extra camera frame it sees
-//! (`gam_memory::EpisodeMemory::attach_sink`), the thread turns
-//! them into rerun archetypes, encodes images (JPEG for colour, 16-bit PNG in
+//! `RecordingStream`. It is a `gam_memory::EpisodeSubscriber`: subscribed to an
+//! episode's `gam_memory::EpisodeStream`, it gets every entry, keyframe, robot state
+//! and extra camera frame of the episode, and the thread turns them into rerun archetypes, encodes images (JPEG for colour, 16-bit PNG in
 //! millimetres for depth) and logs them. The episode's own thread only copies data into
 //! a bounded channel, so the encoding runs beside the episode rather than inside it.
 //!
@@ -51,7 +50,7 @@ use std::time::Duration;
 use gam_core::robot::RobotModel;
 use gam_core::wire::{Frame, RobotState};
 
-use gam_memory::{Entry, MemorySink, SinkReport};
+use gam_memory::{Entry, EpisodeEvent, EpisodeSubscriber, SinkReport};
 
 mod inspect;
 mod rr;
@@ -285,8 +284,8 @@ impl Recorder {
     }
 
     /// Flushes everything to the file (and the viewer, waiting up to 10 s for it) and
-    /// stops the writer. Errors when the writer died before. (As a [`MemorySink`], the
-    /// same through `close`.)
+    /// stops the writer. Errors when the writer died before. (As an [`EpisodeSubscriber`],
+    /// the same through `close`.)
     pub fn finish(&self) -> Result<RecordingStats, RecordingError> {
         let (tx, rx) = mpsc::channel();
         self.send(Msg::Finish(tx));
@@ -311,24 +310,26 @@ impl Recorder {
     }
 }
 
-impl MemorySink for Recorder {
-    fn entry(&self, stamp_s: f64, entry: &Entry) {
-        self.entry_msg(stamp_s, entry);
+impl EpisodeSubscriber for Recorder {
+    fn event(&mut self, stamp_s: f64, event: &EpisodeEvent) {
+        match event {
+            EpisodeEvent::Logged(entry) => self.entry_msg(stamp_s, entry),
+            EpisodeEvent::Keyframe { label, frame, state, .. } => self.keyframe_msg(label, frame, state),
+            EpisodeEvent::Frame { frame, with_depth } => self.frame_msg(frame.clone(), *with_depth),
+            EpisodeEvent::State(state) => self.state_msg(state),
+            // The memory's note about a wrong selection reaches the recording as an entry.
+            EpisodeEvent::StepStarted { .. }
+            | EpisodeEvent::StepSkipped { .. }
+            | EpisodeEvent::SelectionWrong { .. }
+            | EpisodeEvent::Notice(_) => {}
+        }
     }
 
-    fn keyframe(&self, label: &str, frame: &Frame, state: &RobotState) {
-        self.keyframe_msg(label, frame, state);
+    fn wants_frames(&self) -> bool {
+        true
     }
 
-    fn frame(&self, frame: Frame, with_depth: bool) {
-        self.frame_msg(frame, with_depth);
-    }
-
-    fn state(&self, state: &RobotState) {
-        self.state_msg(state);
-    }
-
-    fn close(&self) -> Result<SinkReport, String> {
+    fn close(&mut self) -> Result<SinkReport, String> {
         let stats = self.finish().map_err(|e| e.to_string())?;
         tracing::debug!(?stats, "recording finished");
         Ok(SinkReport { failed_writes: stats.failed_logs, first_error: stats.first_error })

@@ -6,7 +6,6 @@ use gam_core::skill_wire::{GroundedTarget, ObjectCloud, Phase, PromptPoint};
 use gam_core::wire::ActionTarget;
 
 use std::path::PathBuf;
-use std::sync::Arc;
 
 use gam_core::geometry::PixelPoint;
 use gam_core::robot::RobotModel;
@@ -15,7 +14,7 @@ use gam_memory::Entry;
 
 use super::*;
 use gam_memory::test_support::{frame, state};
-use gam_memory::{EpisodeMemory, MemoryConfig};
+use gam_memory::{EpisodeEvent, EpisodeMemory, EpisodeStream, MemoryConfig};
 
 fn temp(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("gam-rec-{name}-{}", std::process::id()));
@@ -50,19 +49,20 @@ fn what_the_memory_sees_is_in_the_file_and_clouds_stay_out_of_the_memory() {
     let path = dir.join("a/episode.rrd");
     let robot = RobotModel::panda().unwrap();
     let target = RecordingTarget { file: Some(path.clone()), connect_url: None };
-    let mut m = EpisodeMemory::new("ep-1", MemoryConfig::default());
+    let mut m = EpisodeStream::new(EpisodeMemory::new("ep-1", MemoryConfig::default()));
     let rec = Recorder::start("ep-1", &target, robot, 0.1).unwrap();
-    m.attach_sink(Arc::new(rec.clone()));
-    m.add_keyframe("start", None, frame(0, 64, 48), state(0, 0.0));
-    m.record(Entry::PlannerRequest {
+    m.subscribe(Box::new(rec.clone()));
+    assert!(m.wants_frames());
+    m.emit(EpisodeEvent::Keyframe { label: "start".into(), step: None, frame: frame(0, 64, 48), state: state(0, 0.0) });
+    m.log(Entry::PlannerRequest {
         step: "s1".into(),
         request: serde_json::from_value(serde_json::json!({"context": [], "frame_seq": 1, "queries": [{
             "role": "object", "text": "the red block", "form": "object", "referent": null, "candidates": [], "position_m": null
         }]}))
         .unwrap(),
     });
-    m.observe_frame(frame(1, 64, 48), true);
-    m.record(Entry::PlannerAnswer {
+    m.emit(EpisodeEvent::Frame { frame: frame(1, 64, 48), with_depth: true });
+    m.log(Entry::PlannerAnswer {
         step: "s1".into(),
         answer: gam_core::planner_wire::SelectAnswer {
             selections: vec![gam_core::planner_wire::Selection {
@@ -74,12 +74,12 @@ fn what_the_memory_sees_is_in_the_file_and_clouds_stay_out_of_the_memory() {
         },
         latency_ms: 1.0,
     });
-    m.record(Entry::SkillFeedback { step: "s1".into(), feedback: feedback(1, 101, 0.3) });
-    m.observe_frame(frame(4, 64, 48), false);
-    m.record(Entry::StepOutcome { step: "s1".into(), completed: true, cause: None, attempts: 1 });
-    m.finish_recording().unwrap().unwrap();
+    m.log(Entry::SkillFeedback { step: "s1".into(), feedback: feedback(1, 101, 0.3) });
+    m.emit(EpisodeEvent::Frame { frame: frame(4, 64, 48), with_depth: false });
+    m.log(Entry::StepOutcome { step: "s1".into(), completed: true, cause: None, attempts: 1 });
+    let (m, reports) = m.finish();
+    reports[0].as_ref().unwrap();
     let stats = rec.stats().unwrap();
-    assert!(!m.is_recording());
     assert_eq!((stats.frames, stats.depth_images, stats.feedbacks), (3, 2, 1), "{stats:?}");
     assert_eq!(stats.failed_logs, 0, "{stats:?}");
     // The memory keeps the feedback without its clouds.
@@ -119,15 +119,15 @@ fn overlays_whose_frame_was_not_recorded_are_left_out() {
     let dir = temp("unregistered");
     let path = dir.join("episode.rrd");
     let target = RecordingTarget { file: Some(path.clone()), connect_url: None };
-    let mut m = EpisodeMemory::new("ep-2", MemoryConfig::default());
+    let mut m = EpisodeStream::new(EpisodeMemory::new("ep-2", MemoryConfig::default()));
     let rec = Recorder::start("ep-2", &target, RobotModel::panda().unwrap(), 0.1).unwrap();
-    m.attach_sink(Arc::new(rec.clone()));
-    m.add_keyframe("start", None, frame(0, 64, 48), state(0, 0.0));
-    m.observe_frame(frame(1, 64, 48), false);
+    m.subscribe(Box::new(rec.clone()));
+    m.emit(EpisodeEvent::Keyframe { label: "start".into(), step: None, frame: frame(0, 64, 48), state: state(0, 0.0) });
+    m.emit(EpisodeEvent::Frame { frame: frame(1, 64, 48), with_depth: false });
     // Frame 101 (0.1 s) was recorded, frame 999 never was.
-    m.record(Entry::SkillFeedback { step: "s1".into(), feedback: feedback(1, 101, 0.3) });
-    m.record(Entry::SkillFeedback { step: "s1".into(), feedback: feedback(2, 999, 0.6) });
-    m.finish_recording().unwrap().unwrap();
+    m.log(Entry::SkillFeedback { step: "s1".into(), feedback: feedback(1, 101, 0.3) });
+    m.log(Entry::SkillFeedback { step: "s1".into(), feedback: feedback(2, 999, 0.6) });
+    m.finish().1[0].as_ref().unwrap();
     let stats = rec.stats().unwrap();
     assert_eq!((stats.feedbacks, stats.unregistered_overlays), (2, 1), "{stats:?}");
     let s = inspect(&path).unwrap();

@@ -2,7 +2,6 @@
 //! and skill (or on components reached over zenoh), step-completion reports.
 
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::{Context, Result};
@@ -174,7 +173,7 @@ fn recording(opts: &RunOptions, record_dir: Option<&Path>, control_period_s: f64
             connect_url: connect_url.clone(),
         };
         let rec = Recorder::start(episode_id, &target, robot.clone(), control_period_s).map_err(|e| e.to_string())?;
-        Ok(Some(Arc::new(rec) as Arc<dyn gam_memory::MemorySink>))
+        Ok(Some(Box::new(rec) as Box<dyn gam_memory::EpisodeSubscriber>))
     })))
 }
 
