@@ -2,7 +2,8 @@
 //! aggregating its lines into a [`Report`] (per-task ID/OOD step completion with Wilson 95%
 //! intervals, retention, per-step rates, failure causes, suite averages), and writing it as
 //! `report.json`, `report.md` and `report.csv`; plus the side-by-side markdown of several
-//! runs for `gam report DIR DIR...`.
+//! runs for `gam report DIR DIR...`, which for two runs ends with their comparison
+//! ([`compare`]: Newcombe's interval of the difference, paired McNemar counts).
 //!
 //! Reports are deterministic: the same episodes, in any order of lines, give the same bytes.
 //! Everything is sorted and there are no wall-clock times. Because the order of lines in
@@ -11,12 +12,13 @@
 //!
 //! Files: [`model`] (the types), [`read`], [`stats`] (aggregation), one file per output
 //! ([`markdown`], [`csv`], [`chart`] for `report.svg`, [`html`] for `report.html`),
-//! [`side_by_side`]; this file writes them all. Each depends only on `model` and on
+//! [`side_by_side`] and [`compare`]; this file writes them all. Each depends only on `model` and on
 //! the files below it, never on this one.
 
 use std::path::Path;
 
 pub mod chart;
+pub mod compare;
 pub mod csv;
 pub mod html;
 pub mod markdown;
@@ -25,6 +27,7 @@ pub mod read;
 pub mod side_by_side;
 pub mod stats;
 
+pub use compare::{compare, mcnemar_exact_p, newcombe_diff_ci95, render_comparison, ComparisonRow};
 pub use csv::render_csv;
 pub use markdown::render_markdown;
 pub use model::*;

@@ -2,12 +2,14 @@
 
 use std::fmt::Write as _;
 
+use super::compare::render_comparison;
 use super::markdown::{causes_table, cell, header, opt_pct, row, stats_cell, strings, DASH};
 use super::model::{Report, TaskReport};
 
 /// Markdown comparing runs side by side: one table with a column group (ID, OOD, retention)
 /// per run, labelled by `label` (the run's directory name), and an average row; tasks in the
-/// first run's order, then tasks only later runs have.
+/// first run's order, then tasks only later runs have. Two runs end with their comparison
+/// ([`render_comparison`]: the first minus the second).
 pub fn render_side_by_side(runs: &[(String, Report)]) -> String {
     let mut out = String::from("# Step completion, side by side\n\n");
     for (label, report) in runs {
@@ -72,6 +74,9 @@ pub fn render_side_by_side(runs: &[(String, Report)]) -> String {
     for (label, report) in runs {
         let _ = write!(out, "\n## Failure causes: `{label}`\n\n");
         out.push_str(&causes_table(report));
+    }
+    if let [(la, a), (lb, b)] = runs {
+        out.push_str(&render_comparison(la, a, lb, b));
     }
     out
 }
