@@ -114,14 +114,18 @@ impl std::io::Write for LossyStderr {
 }
 
 fn main() -> Result<()> {
+    let cli = Cli::parse();
+    // Benchmarks log warnings only (unless RUST_LOG says otherwise): a line per skill goal
+    // or episode would be part of what they time.
+    let default_filter =
+        if matches!(cli.command, Command::Bench { .. }) { "warn,k=warn" } else { "info,zenoh=warn,k=warn" };
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,zenoh=warn,k=warn")),
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default_filter)),
         )
         .with_writer(|| LossyStderr)
         .init();
-    let cli = Cli::parse();
     match cli.command {
         Command::Serve { what: Serve::World(args) } => commands::serve::world(args),
         Command::Serve { what: Serve::Skill(args) } => commands::serve::skill(args),
