@@ -2,6 +2,8 @@
 //! and the [`EpisodeStream`] that hands each event to the memory and to every
 //! [`EpisodeSubscriber`] (a recording, a live viewer, the human-readable trace).
 
+use std::sync::Arc;
+
 use gam_core::wire::{Frame, RobotState};
 
 use crate::{Entry, EpisodeMemory};
@@ -29,8 +31,8 @@ pub enum EpisodeEvent {
     /// A camera frame that is not a keyframe (the planner's frame, the frame after a
     /// skill chunk); only sent when a subscriber [wants frames](EpisodeSubscriber::wants_frames).
     Frame {
-        /// The frame.
-        frame: Frame,
+        /// The frame (shared: a recording hands it to its writer thread without a copy).
+        frame: Arc<Frame>,
         /// Whether its depth matters to the subscriber (the planner's frame).
         with_depth: bool,
     },

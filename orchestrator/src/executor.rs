@@ -7,6 +7,7 @@
 //! goal and follow its feedback, score the step with the evaluator, record a keyframe.
 //! It talks to the world, the skill and the tracker only over zenoh.
 
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use gam_bus as bus;
@@ -364,7 +365,7 @@ async fn run_step(
         observe_pose(c).await?;
         let frame = c.world.frame(wants_instance_ids(c)).await?;
         if stream.wants_frames() {
-            stream.emit(EpisodeEvent::Frame { frame: frame.clone(), with_depth: true });
+            stream.emit(EpisodeEvent::Frame { frame: Arc::new(frame.clone()), with_depth: true });
         }
         let memory = stream.memory();
         let context: Vec<gam_memory::Keyframe> = match step.context {
@@ -497,7 +498,9 @@ async fn run_step(
                             // The frame after the chunk (the world renders it once per
                             // chunk; the skill's next query gets the same one).
                             match c.world.frame(false).await {
-                                Ok(frame) => stream.emit(EpisodeEvent::Frame { frame, with_depth: false }),
+                                Ok(frame) => {
+                                    stream.emit(EpisodeEvent::Frame { frame: Arc::new(frame), with_depth: false })
+                                }
                                 Err(e) => tracing::debug!(error = %e, "no frame for the recording"),
                             }
                         }

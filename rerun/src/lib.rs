@@ -158,7 +158,7 @@ pub struct RecordingStats {
 pub(crate) enum Msg {
     Entry { stamp_s: f64, entry: Box<Entry> },
     Keyframe { label: String, frame: Box<Frame>, state: RobotState },
-    Frame { frame: Box<Frame>, with_depth: bool },
+    Frame { frame: Arc<Frame>, with_depth: bool },
     State(RobotState),
     Finish(mpsc::Sender<RecordingStats>),
 }
@@ -275,8 +275,8 @@ impl Recorder {
         self.send(Msg::Keyframe { label: label.to_owned(), frame: Box::new(frame.clone()), state: state.clone() });
     }
 
-    fn frame_msg(&self, frame: Frame, with_depth: bool) {
-        self.send(Msg::Frame { frame: Box::new(frame), with_depth });
+    fn frame_msg(&self, frame: Arc<Frame>, with_depth: bool) {
+        self.send(Msg::Frame { frame, with_depth });
     }
 
     fn state_msg(&self, state: &RobotState) {
@@ -315,7 +315,7 @@ impl EpisodeSubscriber for Recorder {
         match event {
             EpisodeEvent::Logged(entry) => self.entry_msg(stamp_s, entry),
             EpisodeEvent::Keyframe { label, frame, state, .. } => self.keyframe_msg(label, frame, state),
-            EpisodeEvent::Frame { frame, with_depth } => self.frame_msg(frame.clone(), *with_depth),
+            EpisodeEvent::Frame { frame, with_depth } => self.frame_msg(Arc::clone(frame), *with_depth),
             EpisodeEvent::State(state) => self.state_msg(state),
             // The memory's note about a wrong selection reaches the recording as an entry.
             EpisodeEvent::StepStarted { .. }

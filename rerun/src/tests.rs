@@ -61,7 +61,7 @@ fn what_the_memory_sees_is_in_the_file_and_clouds_stay_out_of_the_memory() {
         }]}))
         .unwrap(),
     });
-    m.emit(EpisodeEvent::Frame { frame: frame(1, 64, 48), with_depth: true });
+    m.emit(EpisodeEvent::Frame { frame: std::sync::Arc::new(frame(1, 64, 48)), with_depth: true });
     m.log(Entry::PlannerAnswer {
         step: "s1".into(),
         answer: gam_core::planner_wire::SelectAnswer {
@@ -75,7 +75,7 @@ fn what_the_memory_sees_is_in_the_file_and_clouds_stay_out_of_the_memory() {
         latency_ms: 1.0,
     });
     m.log(Entry::SkillFeedback { step: "s1".into(), feedback: feedback(1, 101, 0.3) });
-    m.emit(EpisodeEvent::Frame { frame: frame(4, 64, 48), with_depth: false });
+    m.emit(EpisodeEvent::Frame { frame: std::sync::Arc::new(frame(4, 64, 48)), with_depth: false });
     m.log(Entry::StepOutcome { step: "s1".into(), completed: true, cause: None, attempts: 1 });
     let (m, reports) = m.finish();
     reports[0].as_ref().unwrap();
@@ -123,7 +123,7 @@ fn overlays_whose_frame_was_not_recorded_are_left_out() {
     let rec = Recorder::start("ep-2", &target, RobotModel::panda().unwrap(), 0.1).unwrap();
     m.subscribe(Box::new(rec.clone()));
     m.emit(EpisodeEvent::Keyframe { label: "start".into(), step: None, frame: frame(0, 64, 48), state: state(0, 0.0) });
-    m.emit(EpisodeEvent::Frame { frame: frame(1, 64, 48), with_depth: false });
+    m.emit(EpisodeEvent::Frame { frame: std::sync::Arc::new(frame(1, 64, 48)), with_depth: false });
     // Frame 101 (0.1 s) was recorded, frame 999 never was.
     m.log(Entry::SkillFeedback { step: "s1".into(), feedback: feedback(1, 101, 0.3) });
     m.log(Entry::SkillFeedback { step: "s1".into(), feedback: feedback(2, 999, 0.6) });

@@ -89,11 +89,45 @@ impl gam_bus::skill::Skill for EchoSkill {
     }
 }
 
+/// Goal -> first feedback of `goals` goals (after 20 unmeasured ones), milliseconds, sorted.
+async fn time_goals(client: &gam_bus::skill::SkillClient, goals: usize) -> Result<Vec<f64>> {
+    use gam_bus::skill::GoalEvent;
+    use gam_core::skill_wire::{FrameRef, SkillGoal, SkillLimits, SkillTarget};
+    let mut ms = Vec::with_capacity(goals);
+    for i in 0..goals + 20 {
+        let goal = SkillGoal {
+            v: gam_core::PROTOCOL_VERSION,
+            goal_id: format!("b{i}"),
+            operation: "bench".into(),
+            targets: vec![SkillTarget {
+                role: "object".into(),
+                label: String::new(),
+                frame: FrameRef { camera: "front".into(), seq: None },
+                points: vec![gam_core::PixelPoint::new(1.0, 1.0)],
+                box_2d: None,
+            }],
+            limits: SkillLimits::default(),
+            preempt: false,
+            report_clouds: false,
+        };
+        let t = Instant::now();
+        let mut handle = client.send(&goal).await?;
+        let first = handle.next().await?;
+        let dt = t.elapsed().as_secs_f64() * 1e3;
+        anyhow::ensure!(matches!(first, GoalEvent::Feedback(_)), "expected feedback first");
+        handle.result().await?;
+        if i >= 20 {
+            ms.push(dt);
+        }
+    }
+    ms.sort_by(f64::total_cmp);
+    Ok(ms)
+}
+
 #[allow(clippy::print_stdout)]
 pub fn skill_rtt(args: SkillRttArgs) -> Result<()> {
-    use gam_bus::skill::{GoalEvent, SkillClient, SkillServer};
+    use gam_bus::skill::{SkillClient, SkillServer};
     use gam_bus::{self as bus, BusConfig};
-    use gam_core::skill_wire::{FrameRef, SkillGoal, SkillLimits, SkillTarget};
     anyhow::ensure!(args.goals > 0, "--goals must be at least 1");
     super::runtime()?.block_on(async move {
         let port = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port();
@@ -105,41 +139,14 @@ pub fn skill_rtt(args: SkillRttArgs) -> Result<()> {
         client.wait_alive(std::time::Duration::from_secs(10)).await?;
         // Both goal forms, the put form (what the client uses) last.
         for (form, client) in [("query form", client.clone().query_form_only()), ("put form", client)] {
-        let mut ms = Vec::with_capacity(args.goals);
-        for i in 0..args.goals + 20 {
-            let goal = SkillGoal {
-                v: gam_core::PROTOCOL_VERSION,
-                goal_id: format!("b{i}"),
-                operation: "bench".into(),
-                targets: vec![SkillTarget {
-                    role: "object".into(),
-                    label: String::new(),
-                    frame: FrameRef { camera: "front".into(), seq: None },
-                    points: vec![gam_core::PixelPoint::new(1.0, 1.0)],
-                    box_2d: None,
-                }],
-                limits: SkillLimits::default(),
-                preempt: false,
-                report_clouds: false,
-            };
-            let t = Instant::now();
-            let mut handle = client.send(&goal).await?;
-            let first = handle.next().await?;
-            let dt = t.elapsed().as_secs_f64() * 1e3;
-            anyhow::ensure!(matches!(first, GoalEvent::Feedback(_)), "expected feedback first");
-            handle.result().await?;
-            if i >= 20 {
-                ms.push(dt);
-            }
-        }
-        ms.sort_by(f64::total_cmp);
-        let at = |q: f64| ms[((ms.len() - 1) as f64 * q).round() as usize];
-        println!(
-            "skill goal -> first feedback over loopback TCP ({form}; two sessions, echo skill, no world execute), {} goals: p50 {:.3} ms, p99 {:.3} ms",
-            ms.len(),
-            at(0.5),
-            at(0.99)
-        );
+            let ms = time_goals(&client, args.goals).await?;
+            let at = |q: f64| ms[((ms.len() - 1) as f64 * q).round() as usize];
+            println!(
+                "skill goal -> first feedback over loopback TCP ({form}; two sessions, echo skill, no world execute), {} goals: p50 {:.3} ms, p99 {:.3} ms",
+                ms.len(),
+                at(0.5),
+                at(0.99)
+            );
         }
         println!("(goal for the put form: p50 at most 0.15 ms, under half of benchmarks/ws_echo.py)");
         client_session.close().await.map_err(|e| anyhow::anyhow!("{e}"))?;

@@ -6,7 +6,7 @@
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
 
-use super::markdown::{cell, header, row, strings, DASH};
+use super::markdown::{cell, header, row, DASH};
 use super::model::{Report, VariantStats};
 use super::stats::wilson_ci95;
 use crate::episode::Variant;
@@ -188,11 +188,17 @@ pub fn render_comparison(label_a: &str, a: &Report, label_b: &str, b: &Report) -
          the steps only `{lb}` completed, and the exact McNemar p-value."
     );
     out.push('\n');
-    let head =
-        strings(&["Task", "Variant", label_a, label_b, "Difference", "95% interval", "Only A", "Only B", "McNemar p"]);
-    let mut head: Vec<String> = head.iter().map(|h| cell(h)).collect();
-    head[6] = format!("Only `{la}`");
-    head[7] = format!("Only `{lb}`");
+    let head = [
+        "Task".to_string(),
+        "Variant".into(),
+        la.clone(),
+        lb.clone(),
+        "Difference".into(),
+        "95% interval".into(),
+        format!("Only `{la}`"),
+        format!("Only `{lb}`"),
+        "McNemar p".into(),
+    ];
     out.push_str(&header(&head, 2));
     let rows = compare(a, b);
     if rows.is_empty() {
