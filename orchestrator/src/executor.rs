@@ -142,7 +142,7 @@ fn cause_of(f: FailureCause) -> StepCause {
 }
 
 async fn apply_events(
-    c: &Components,
+    c: &mut Components,
     trial: &Trial,
     when: &EventTime,
     stream: &mut EpisodeStream<'_>,
@@ -321,7 +321,7 @@ fn planner_view(
 /// Moves the arm to the observation pose (the Panda's ready pose, gripper open) so that
 /// it does not hide the table from the camera when the planner looks, as a robot
 /// retreats before a new selection. Joint-space path at half the velocity limits.
-async fn observe_pose(c: &Components) -> Result<(), EpisodeError> {
+async fn observe_pose(c: &mut Components) -> Result<(), EpisodeError> {
     let state = c.world.state().await?;
     let robot = &c.robot;
     let target = gam_core::robot::PANDA_READY_Q;

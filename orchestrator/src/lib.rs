@@ -10,6 +10,8 @@
 pub mod episode;
 pub mod evaluator;
 pub mod executor;
+pub mod manifest;
+pub mod merge;
 pub mod report;
 pub mod run_dir;
 pub mod suite;

@@ -1,7 +1,10 @@
 //! Run directories: what an evaluation writes, and how it is read back.
 //!
 //! ```text
+//! run.json                       what the run was started with (crate::manifest)
 //! episodes.jsonl                 one EpisodeLine per finished episode, flushed as written
+//!                                (in the order episodes finish), rewritten in plan order
+//!                                when the eval ends
 //! episodes/<episode id>/         each episode's memory (episode.json, keyframes/) and recording
 //! report.{json,md,csv,svg,html}  built from episodes.jsonl alone
 //! ```
@@ -98,6 +101,61 @@ impl RunDir {
         Ok(RunWriter { dir: self.clone(), file })
     }
 
+    /// Opens a run directory to go on with: returns the finished episodes among `planned`
+    /// (episode ids) found in `episodes.jsonl`, by id, and a writer that appends after
+    /// them. The folders of planned episodes without a line (killed mid-episode) are
+    /// removed, so that they are recorded again from the start. `episodes.jsonl` is first
+    /// rewritten with only the kept lines, atomically (a truncated last line goes).
+    pub fn resume(
+        &self,
+        planned: &[String],
+    ) -> Result<(RunWriter, std::collections::BTreeMap<String, EpisodeLine>), RunDirError> {
+        let mut kept = std::collections::BTreeMap::new();
+        for line in self.read_episodes()? {
+            let id = episode_id(&line.task, line.variant, line.trial);
+            if planned.contains(&id) {
+                kept.entry(id).or_insert(line);
+            }
+        }
+        for id in planned.iter().filter(|id| !kept.contains_key(*id)) {
+            let dir = self.episode_dir(id);
+            match std::fs::remove_dir_all(&dir) {
+                Ok(()) => {}
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+                Err(source) => return Err(RunDirError::Io { path: dir, source }),
+            }
+        }
+        let ordered: Vec<&EpisodeLine> = planned.iter().filter_map(|id| kept.get(id)).collect();
+        self.replace_episodes(&ordered)?;
+        let path = self.episodes_jsonl();
+        let file =
+            std::fs::OpenOptions::new().append(true).open(&path).map_err(|source| RunDirError::Io { path, source })?;
+        Ok((RunWriter { dir: self.clone(), file }, kept))
+    }
+
+    /// Replaces `episodes.jsonl` with `lines`, atomically: written to a temporary file
+    /// beside it, then renamed over it, so a kill at any moment leaves the old file or the
+    /// new one.
+    pub fn replace_episodes(&self, lines: &[&EpisodeLine]) -> Result<(), RunDirError> {
+        let path = self.episodes_jsonl();
+        let tmp = self.root.join(format!("{EPISODES_JSONL}.tmp"));
+        let mut text = String::new();
+        for line in lines {
+            let id = episode_id(&line.task, line.variant, line.trial);
+            let json = serde_json::to_string(line)
+                .map_err(|e| RunDirError::Serialize { rel: Self::episode_rel(&id), message: e.to_string() })?;
+            text.push_str(&json);
+            text.push('\n');
+        }
+        let write = || -> std::io::Result<()> {
+            let mut f = File::create(&tmp)?;
+            f.write_all(text.as_bytes())?;
+            f.sync_all()
+        };
+        write().map_err(|source| RunDirError::Io { path: tmp.clone(), source })?;
+        std::fs::rename(&tmp, &path).map_err(|source| RunDirError::Io { path, source })
+    }
+
     /// Saves an episode's memory under `episodes/<episode id>/` and sets its line's
     /// `record`; returns that relative folder.
     pub fn save_episode(&self, run: &mut EpisodeRun) -> Result<String, RunDirError> {
@@ -152,9 +210,14 @@ impl RunWriter {
 
     /// Saves the episode's memory ([`RunDir::save_episode`]) and appends its line.
     pub fn append(&mut self, run: &mut EpisodeRun) -> Result<(), RunDirError> {
-        let rel = self.dir.save_episode(run)?;
-        let json = serde_json::to_string(&run.line)
-            .map_err(|e| RunDirError::Serialize { rel: rel.clone(), message: e.to_string() })?;
+        self.dir.save_episode(run)?;
+        self.append_line(&run.line)
+    }
+
+    /// Appends an episode's line (its memory already saved), flushed.
+    pub fn append_line(&mut self, line: &EpisodeLine) -> Result<(), RunDirError> {
+        let rel = RunDir::episode_rel(&episode_id(&line.task, line.variant, line.trial));
+        let json = serde_json::to_string(line).map_err(|e| RunDirError::Serialize { rel, message: e.to_string() })?;
         let path = self.dir.episodes_jsonl();
         writeln!(self.file, "{json}")
             .and_then(|()| self.file.flush())

@@ -1,12 +1,21 @@
-//! The evaluation loop: every planned episode of a suite, in order, on one set of
-//! components, each line written to the run directory as it finishes; then the report.
+//! The evaluation loop: the planned episodes of a suite on one or more workers (each its
+//! own set of components: world, skill, planner), each line written to the run directory
+//! as it finishes; then the lines in plan order and the report.
+//!
+//! An episode's outcome depends on its trial and seed only, never on which worker ran it
+//! or what ran before it there, so the files are the same for any worker count.
+
+use std::collections::BTreeMap;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::Arc;
 
 use gam_scenarios::{Scenario, Variant};
+use tracing::Instrument as _;
 
 use crate::episode::EpisodeLine;
 use crate::executor::{run_episode, Components, EpisodeError, Trace};
 use crate::report::{self, Report, ReportError, RunMeta};
-use crate::run_dir::{RunDirError, RunWriter};
+use crate::run_dir::{RunDir, RunDirError, RunWriter};
 
 /// One episode of the plan: trial `trial` of `variant` of scenario number `scenario`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -34,12 +43,15 @@ pub fn plan(scenarios: &[Scenario], trials_id: Option<u32>, trials_ood: Option<u
         .collect()
 }
 
-/// Told as the suite goes (a progress bar, a log).
+/// Told as the suite goes (a progress bar, a log), from the task that writes the lines.
 pub trait Progress: Send {
-    /// An episode starts: `task variant trial`.
-    fn started(&mut self, label: &str);
-    /// An episode's line was written.
-    fn finished(&mut self, line: &EpisodeLine);
+    /// Worker `worker` starts an episode: `task variant trial`.
+    fn started(&mut self, worker: usize, label: &str);
+    /// An episode's line was written (by worker `worker`; `None` for an episode kept from
+    /// an earlier run).
+    fn finished(&mut self, worker: Option<usize>, line: &EpisodeLine);
+    /// Worker `worker` has no more episodes to run.
+    fn idle(&mut self, _worker: usize) {}
 }
 
 /// Tells nothing.
@@ -47,8 +59,8 @@ pub trait Progress: Send {
 pub struct NoProgress;
 
 impl Progress for NoProgress {
-    fn started(&mut self, _label: &str) {}
-    fn finished(&mut self, _line: &EpisodeLine) {}
+    fn started(&mut self, _worker: usize, _label: &str) {}
+    fn finished(&mut self, _worker: Option<usize>, _line: &EpisodeLine) {}
 }
 
 /// What stops a suite (every line written before it is kept).
@@ -67,41 +79,162 @@ pub enum SuiteError {
         message: String,
     },
     /// An episode ended with a component error.
-    #[error(transparent)]
-    Episode(#[from] EpisodeError),
+    #[error("worker {worker}: {source}")]
+    Episode {
+        /// The worker it ran on.
+        worker: usize,
+        /// What failed.
+        #[source]
+        source: EpisodeError,
+    },
     /// The run directory could not be written.
     #[error(transparent)]
     RunDir(#[from] RunDirError),
+    /// A worker's task ended without reporting (it panicked).
+    #[error("worker {worker} died: {message}")]
+    WorkerDied {
+        /// The worker.
+        worker: usize,
+        /// The panic or cancellation.
+        message: String,
+    },
 }
 
-/// Runs every episode of `plan` (trial seeds from `seed`) with `c`, appending each line to
-/// `out` as it finishes; returns the lines in plan order.
+/// The episode id of a planned episode.
+pub fn planned_id(scenarios: &[Scenario], p: &PlannedEpisode) -> String {
+    crate::episode::episode_id(scenarios[p.scenario].name(), p.variant, p.trial)
+}
+
+/// Makes a worker's trace (its lines carry the worker's id).
+pub type TraceFactory = dyn Fn(usize) -> Box<dyn Trace> + Send + Sync;
+
+/// A suite to run.
+#[derive(Debug)]
+pub struct SuiteRun<'a> {
+    /// The scenarios the plan indexes.
+    pub scenarios: Arc<[Scenario]>,
+    /// The episodes to run, in plan order.
+    pub plan: &'a [PlannedEpisode],
+    /// The run seed (trial seeds are drawn from it).
+    pub seed: u64,
+    /// Episodes already finished (an eval being resumed), by episode id: kept, not run.
+    pub done: BTreeMap<String, EpisodeLine>,
+}
+
+enum WorkerReport {
+    Started { worker: usize, index: usize },
+    Done { worker: usize, index: usize, result: Result<EpisodeLine, SuiteError> },
+    Idle { worker: usize },
+}
+
+/// Runs the episodes of `run.plan` not in `run.done` on the workers (one set of
+/// components each, at most one episode at a time each; episodes are handed out in plan
+/// order), saving each episode's memory and appending its line to `out` as it finishes.
+/// On the first error no new episode starts; the ones running finish and are written,
+/// and the error is returned. Returns the lines in plan order, and the workers'
+/// components.
 pub async fn run_suite(
-    scenarios: &[Scenario],
-    plan: &[PlannedEpisode],
+    run: SuiteRun<'_>,
+    workers: Vec<Components>,
+    out: &mut RunWriter,
+    make_trace: &TraceFactory,
+    progress: &mut dyn Progress,
+) -> Result<(Vec<EpisodeLine>, Vec<Components>), SuiteError> {
+    let SuiteRun { scenarios, plan, seed, mut done } = run;
+    let ids: Vec<String> = plan.iter().map(|p| planned_id(&scenarios, p)).collect();
+    for line in ids.iter().filter_map(|id| done.get(id)) {
+        progress.finished(None, line);
+    }
+    let todo: Arc<Vec<usize>> = Arc::new((0..plan.len()).filter(|&i| !done.contains_key(&ids[i])).collect());
+    let plan: Arc<Vec<PlannedEpisode>> = Arc::new(plan.to_vec());
+    let next = Arc::new(AtomicUsize::new(0));
+    let stop = Arc::new(AtomicBool::new(false));
+    let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel::<WorkerReport>();
+    let mut handles = Vec::with_capacity(workers.len());
+    for (worker, mut c) in workers.into_iter().enumerate() {
+        let (scenarios, plan, todo, next, stop, tx) =
+            (scenarios.clone(), plan.clone(), todo.clone(), next.clone(), stop.clone(), tx.clone());
+        let dir = out.dir().clone();
+        let mut trace = make_trace(worker);
+        let task = async move {
+            loop {
+                if stop.load(Ordering::SeqCst) {
+                    break;
+                }
+                let n = next.fetch_add(1, Ordering::SeqCst);
+                let Some(&index) = todo.get(n) else { break };
+                let _ = tx.send(WorkerReport::Started { worker, index });
+                let p = plan[index];
+                let result = run_one(&scenarios[p.scenario], &p, seed, &mut c, &dir, trace.as_mut(), worker).await;
+                let _ = tx.send(WorkerReport::Done { worker, index, result });
+            }
+            let _ = tx.send(WorkerReport::Idle { worker });
+            c
+        };
+        handles.push(tokio::spawn(task.instrument(tracing::info_span!("worker", id = worker))));
+    }
+    drop(tx);
+    let mut first_error = None;
+    while let Some(report) = rx.recv().await {
+        match report {
+            WorkerReport::Started { worker, index } => {
+                let p = &plan[index];
+                progress
+                    .started(worker, &format!("{} {} {}", scenarios[p.scenario].name(), p.variant.as_str(), p.trial));
+            }
+            WorkerReport::Done { worker, index, result } => {
+                match result.and_then(|line| Ok(out.append_line(&line).map(|()| line)?)) {
+                    Ok(line) => {
+                        progress.finished(Some(worker), &line);
+                        done.insert(ids[index].clone(), line);
+                    }
+                    Err(e) => {
+                        stop.store(true, Ordering::SeqCst);
+                        first_error.get_or_insert(e);
+                    }
+                }
+            }
+            WorkerReport::Idle { worker } => progress.idle(worker),
+        }
+    }
+    let mut components = Vec::with_capacity(handles.len());
+    for (worker, h) in handles.into_iter().enumerate() {
+        match h.await {
+            Ok(c) => components.push(c),
+            Err(e) => {
+                first_error.get_or_insert(SuiteError::WorkerDied { worker, message: e.to_string() });
+            }
+        }
+    }
+    if let Some(e) = first_error {
+        return Err(e);
+    }
+    let lines: Vec<EpisodeLine> = ids.iter().filter_map(|id| done.remove(id)).collect();
+    let refs: Vec<&EpisodeLine> = lines.iter().collect();
+    out.dir().replace_episodes(&refs)?;
+    Ok((lines, components))
+}
+
+/// Draws the trial of `p`, runs it and saves its memory into `dir`.
+async fn run_one(
+    s: &Scenario,
+    p: &PlannedEpisode,
     seed: u64,
     c: &mut Components,
-    out: &mut RunWriter,
+    dir: &RunDir,
     trace: &mut dyn Trace,
-    progress: &mut dyn Progress,
-) -> Result<Vec<EpisodeLine>, SuiteError> {
-    let mut lines = Vec::with_capacity(plan.len());
-    for p in plan {
-        let s = &scenarios[p.scenario];
-        progress.started(&format!("{} {} {}", s.name(), p.variant.as_str(), p.trial));
-        let trial_seed = s.trial_seed(seed, p.variant, p.trial);
-        let trial = s.trial(p.variant, p.trial, trial_seed).map_err(|e| SuiteError::Trial {
-            task: s.name().to_owned(),
-            variant: p.variant.as_str(),
-            trial: p.trial,
-            message: e.to_string(),
-        })?;
-        let mut run = run_episode(&trial, c, trace).await?;
-        out.append(&mut run)?;
-        progress.finished(&run.line);
-        lines.push(run.line);
-    }
-    Ok(lines)
+    worker: usize,
+) -> Result<EpisodeLine, SuiteError> {
+    let trial_seed = s.trial_seed(seed, p.variant, p.trial);
+    let trial = s.trial(p.variant, p.trial, trial_seed).map_err(|e| SuiteError::Trial {
+        task: s.name().to_owned(),
+        variant: p.variant.as_str(),
+        trial: p.trial,
+        message: e.to_string(),
+    })?;
+    let mut run = run_episode(&trial, c, trace).await.map_err(|source| SuiteError::Episode { worker, source })?;
+    dir.save_episode(&mut run)?;
+    Ok(run.line)
 }
 
 /// The report of a suite's lines, tasks in the suite's order.

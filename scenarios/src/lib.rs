@@ -93,6 +93,9 @@ pub struct Scenario {
     pub file: ScenarioFile,
     /// Where it was loaded from (a path or `builtin:<name>`).
     pub source: String,
+    /// SHA-256 of the file's text, lowercase hex: what a run directory records so that a
+    /// resumed or merged run can tell that the scenario did not change.
+    pub sha256: String,
 }
 
 struct Checker<'a> {
@@ -140,7 +143,17 @@ pub fn load_str(src: &str, file: &str) -> Result<Scenario, ScenarioError> {
         ScenarioError { file: file.into(), line, column, field, message, hint }
     })?;
     validate(&parsed, src, file)?;
-    Ok(Scenario { file: parsed, source: file.into() })
+    Ok(Scenario { file: parsed, source: file.into(), sha256: sha256_hex(src.as_bytes()) })
+}
+
+/// SHA-256 of `bytes` as lowercase hex.
+pub fn sha256_hex(bytes: &[u8]) -> String {
+    use sha2::Digest as _;
+    use std::fmt::Write as _;
+    sha2::Sha256::digest(bytes).iter().fold(String::with_capacity(64), |mut s, b| {
+        let _ = write!(s, "{b:02x}");
+        s
+    })
 }
 
 /// Loads and validates a scenario file.

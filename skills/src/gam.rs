@@ -232,7 +232,7 @@ impl Skill for GamSkill {
 
     async fn run(&self, goal: SkillGoal, ctx: GoalContext) -> SkillResult {
         let started = Instant::now();
-        self.grounder.begin_goal();
+        self.grounder.begin_goal(&goal.goal_id);
         let mut head = (self.head)();
         let mut builder = ObservationBuilder::new(self.config.observation.clone(), self.robot.clone());
         let mut self_filter = self.robot.clone();

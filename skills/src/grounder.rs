@@ -91,8 +91,10 @@ pub trait Grounder: Send + Sync {
         self.ground(input.frame, input.prompts).await
     }
 
-    /// A new goal starts: forget whatever was kept about the previous goal's targets.
-    fn begin_goal(&self) {}
+    /// Goal `goal_id` starts: forget whatever was kept about the previous goal's targets.
+    /// Anything drawn at random for the goal is drawn from the goal id, so that an
+    /// episode's outcome does not depend on which episodes ran before it on this skill.
+    fn begin_goal(&self, _goal_id: &str) {}
 }
 
 /// Channels of [`pixel_features`]: mean R, G, B and depth.
@@ -167,6 +169,12 @@ impl SimTruthGrounder {
         let rng = Mutex::new(rand_chacha::ChaCha8Rng::seed_from_u64(noise.seed));
         Self { world, noise, rng }
     }
+}
+
+/// FNV-1a of `text`: a stable 64-bit hash (std's hasher may change between releases, and
+/// the noise of a goal must not).
+fn fnv1a64(text: &str) -> u64 {
+    text.bytes().fold(0xcbf2_9ce4_8422_2325, |h, b| (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3))
 }
 
 /// The instance most prompt pixels land on (ties: the smallest id), ignoring nothing,
@@ -251,6 +259,12 @@ impl Grounder for SimTruthGrounder {
 
     fn needs_instance_ids(&self) -> bool {
         true
+    }
+
+    fn begin_goal(&self, goal_id: &str) {
+        if let Ok(mut rng) = self.rng.lock() {
+            *rng = rand_chacha::ChaCha8Rng::seed_from_u64(self.noise.seed ^ fnv1a64(goal_id));
+        }
     }
 
     async fn ground(&self, frame: &Frame, prompts: &[Prompt]) -> Result<Grounding, GrounderError> {

@@ -1,12 +1,10 @@
 //! `gam eval`, `gam run` and `gam report` as a user runs them (the binary, in its own
-//! process): reproducible reports, a run killed part-way, scenario errors that stop
-//! everything, and the memory rule of the Uncover task.
+//! process): reproducible reports, scenario errors that stop everything, and the memory
+//! rule of the Uncover task (a run killed part-way is in `eval_scale`).
 
 use std::path::Path;
-use std::process::Command;
-use std::time::{Duration, Instant};
 
-use crate::support::{gam_bin, gam_output as gam, out_dir};
+use crate::support::{gam_output as gam, out_dir};
 
 fn scenario(name: &str) -> String {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/tasks").join(name).display().to_string()
@@ -56,38 +54,6 @@ fn same_seed_same_report_bytes() {
     let rc: serde_json::Value = serde_json::from_slice(&std::fs::read(c.join("report.json")).unwrap()).unwrap();
     assert!(rc["planner"].as_str().unwrap().starts_with("replay"), "{}", rc["planner"]);
     assert_eq!(rc["episodes"], report["episodes"], "the replayed episodes differ");
-}
-
-#[test]
-fn a_killed_run_keeps_finished_episodes_and_report_rebuilds() {
-    let d = out_dir("killed");
-    let sc = scenario("restore_layout.toml");
-    let mut child = Command::new(gam_bin())
-        .args(["eval", &sc, "--trials-id", "20", "--trials-ood", "0", "--out", d.to_str().unwrap()])
-        .env("RUST_LOG", "warn")
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .unwrap();
-    let jsonl = d.join("episodes.jsonl");
-    let start = Instant::now();
-    loop {
-        let n = std::fs::read_to_string(&jsonl).map(|s| s.lines().count()).unwrap_or(0);
-        if n >= 2 || start.elapsed() > Duration::from_secs(240) {
-            break;
-        }
-        std::thread::sleep(Duration::from_millis(100));
-    }
-    child.kill().unwrap();
-    child.wait().unwrap();
-    let text = std::fs::read_to_string(&jsonl).unwrap();
-    let complete: Vec<&str> = text.lines().filter(|l| serde_json::from_str::<serde_json::Value>(l).is_ok()).collect();
-    assert!(complete.len() >= 2, "{text}");
-    assert!(complete.len() < 20, "the run was not killed part-way");
-    let out = gam(&["report", d.to_str().unwrap()]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(d.join("report.json")).unwrap()).unwrap();
-    assert_eq!(report["episodes"].as_array().unwrap().len(), complete.len());
 }
 
 #[test]

@@ -8,6 +8,7 @@
 mod support;
 
 mod eval_runs;
+mod eval_scale;
 mod mmdit_head;
 mod molmo2_eval;
 mod molmo2_http;

@@ -35,9 +35,9 @@ pub use read::{read_episodes, read_report};
 pub use side_by_side::render_side_by_side;
 pub use stats::{build, build_with_task_order, wilson_ci95};
 
-/// episode records under `dir`, [`html`]) into `dir`, creating it if needed.
 /// Writes `report.json` (pretty, trailing newline), `report.md`, `report.csv`,
 /// `report.svg` (the chart, [`chart`]) and `report.html` (the page, with the
+/// episode records under `dir`, [`html`]) into `dir`, creating it if needed.
 pub fn write_all(report: &Report, dir: &Path) -> Result<(), ReportError> {
     std::fs::create_dir_all(dir).map_err(|source| ReportError::Io { path: dir.to_path_buf(), source })?;
     let svg = chart::render_svg(&[(String::new(), report)])?;

@@ -350,7 +350,7 @@ impl Grounder for VisionGrounder {
         Self::NAME
     }
 
-    fn begin_goal(&self) {
+    fn begin_goal(&self, _goal_id: &str) {
         self.forget();
     }
 

@@ -1,0 +1,163 @@
+//! Evaluation at scale, as a user runs it: `gam eval --workers N`, `--shard K/N` with
+//! `gam report --merge`, and `--resume` after a SIGKILL all give the same bytes as one
+//! uninterrupted run on one worker; merges and resumes of different runs are refused
+//! with the field that differs.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use crate::support::{gam_bin, gam_output as gam, out_dir};
+
+fn scenario(name: &str) -> String {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/tasks").join(name).display().to_string()
+}
+
+/// The suite of these tests: two tasks, 2 ID and 1 OOD trial each (6 episodes), seed 3.
+fn suite_args(out: &Path) -> Vec<String> {
+    [
+        scenario("sort_into_bowls.toml"),
+        scenario("restore_layout.toml"),
+        "--trials-id".into(),
+        "2".into(),
+        "--trials-ood".into(),
+        "1".into(),
+        "--seed".into(),
+        "3".into(),
+        "--out".into(),
+        out.display().to_string(),
+    ]
+    .into()
+}
+
+fn eval(out: &Path, extra: &[&str]) -> std::process::Output {
+    let mut args = vec!["eval".to_owned()];
+    args.extend(suite_args(out));
+    args.extend(extra.iter().map(|s| (*s).to_owned()));
+    let refs: Vec<&str> = args.iter().map(String::as_str).collect();
+    gam(&refs)
+}
+
+fn ok(out: &std::process::Output, what: &str) {
+    assert!(out.status.success(), "{what}: {}", String::from_utf8_lossy(&out.stderr));
+}
+
+/// The files that must be byte-identical between equivalent runs.
+const SAME: [&str; 5] = ["run.json", "episodes.jsonl", "report.json", "report.md", "report.csv"];
+
+fn assert_same(a: &Path, b: &Path, what: &str) {
+    for f in SAME {
+        let (x, y) = (std::fs::read(a.join(f)).unwrap(), std::fs::read(b.join(f)).unwrap());
+        assert!(x == y, "{what}: {f} differs between {} and {}", a.display(), b.display());
+    }
+    let ids = |d: &Path| -> Vec<PathBuf> {
+        let mut v: Vec<PathBuf> =
+            std::fs::read_dir(d.join("episodes")).unwrap().map(|e| e.unwrap().file_name().into()).collect();
+        v.sort();
+        v
+    };
+    assert_eq!(ids(a), ids(b), "{what}: the episode folders differ");
+}
+
+#[test]
+fn workers_and_merged_shards_give_the_same_bytes_as_one_worker() {
+    let (one, three) = (out_dir("scale-w1"), out_dir("scale-w3"));
+    ok(&eval(&one, &[]), "--workers 1");
+    ok(&eval(&three, &["--workers", "3"]), "--workers 3");
+    assert_same(&one, &three, "--workers 3");
+    let lines = std::fs::read_to_string(one.join("episodes.jsonl")).unwrap();
+    assert_eq!(lines.lines().count(), 6, "{lines}");
+    let (s1, s2, merged) = (out_dir("scale-s1"), out_dir("scale-s2"), out_dir("scale-merged"));
+    ok(&eval(&s1, &["--shard", "1/2"]), "--shard 1/2");
+    ok(&eval(&s2, &["--shard", "2/2", "--workers", "2"]), "--shard 2/2");
+    assert_eq!(std::fs::read_to_string(s1.join("episodes.jsonl")).unwrap().lines().count(), 3);
+    let (s1s, s2s, ms) = (s1.display().to_string(), s2.display().to_string(), merged.display().to_string());
+    // Shards in any order.
+    ok(&gam(&["report", "--merge", &ms, &s2s, &s1s]), "gam report --merge");
+    assert_same(&one, &merged, "--shard 1/2 + 2/2 merged");
+
+    // A shard of another seed is refused, naming the file and the field.
+    let other = out_dir("scale-s2-seed4");
+    let mut args = vec!["eval".to_owned()];
+    args.extend(suite_args(&other).into_iter().map(|a| if a == "3" { "4".to_owned() } else { a }));
+    args.extend(["--shard".to_owned(), "2/2".to_owned()]);
+    let refs: Vec<&str> = args.iter().map(String::as_str).collect();
+    ok(&gam(&refs), "--shard 2/2 --seed 4");
+    let bad = out_dir("scale-merge-bad");
+    let out = gam(&["report", "--merge", &bad.display().to_string(), &s1s, &other.display().to_string()]);
+    assert!(!out.status.success(), "a merge of different seeds was accepted");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("run.json") && err.contains("`seed`: 3 in the run directory, 4 now"), "{err}");
+    // A missing shard is named.
+    let out = gam(&["report", "--merge", &bad.display().to_string(), &s1s]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("shard 2/2 of the 2 is missing"), "{err}");
+}
+
+#[test]
+fn a_killed_eval_resumes_to_the_same_bytes() {
+    let (reference, killed) = (out_dir("resume-ref"), out_dir("resume-killed"));
+    ok(&eval(&reference, &[]), "the uninterrupted run");
+    let mut args = vec!["eval".to_owned()];
+    args.extend(suite_args(&killed));
+    let mut child = Command::new(gam_bin())
+        .args(&args)
+        .env("RUST_LOG", "warn")
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let jsonl = killed.join("episodes.jsonl");
+    let start = Instant::now();
+    loop {
+        let n = std::fs::read_to_string(&jsonl).map(|s| s.lines().count()).unwrap_or(0);
+        if n >= 2 || start.elapsed() > Duration::from_secs(240) {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    child.kill().unwrap(); // SIGKILL
+    child.wait().unwrap();
+    let kept = std::fs::read_to_string(&jsonl).unwrap();
+    let complete = kept.lines().filter(|l| serde_json::from_str::<serde_json::Value>(l).is_ok()).count();
+    assert!((2..6).contains(&complete), "the run was not killed part-way: {kept}");
+    // What was recorded is readable as it is.
+    ok(&gam(&["report", &killed.display().to_string()]), "gam report on the killed run");
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(killed.join("report.json")).unwrap()).unwrap();
+    assert_eq!(report["episodes"].as_array().unwrap().len(), complete);
+
+    // Another seed or planner is refused, naming the difference, and nothing is lost.
+    let dir = killed.display().to_string();
+    for (flag, value, field) in
+        [("--seed", "4", "`seed`: 3 in the run directory, 4 now"), ("--planner", "oracle", "`planner`")]
+    {
+        let mut args = vec!["eval".to_owned()];
+        args.extend(suite_args(&killed).into_iter().map(|a| {
+            if flag == "--seed" && a == "3" {
+                value.to_owned()
+            } else {
+                a
+            }
+        }));
+        if flag == "--planner" {
+            args.extend([flag.to_owned(), value.to_owned()]);
+        }
+        args.extend(["--resume".to_owned(), dir.clone()]);
+        let refs: Vec<&str> = args.iter().map(String::as_str).collect();
+        let out = gam(&refs);
+        assert!(!out.status.success(), "a resume with {flag} {value} was accepted");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains("refusing to resume") && err.contains(field), "{flag}: {err}");
+        assert_eq!(std::fs::read_to_string(&jsonl).unwrap(), kept, "a refused resume changed episodes.jsonl");
+    }
+
+    let out = eval(&killed, &["--resume", &dir, "--workers", "2"]);
+    ok(&out, "--resume");
+    assert_same(&reference, &killed, "killed and resumed");
+    // The rebuilt report of a run directory is the eval's own.
+    let before = std::fs::read(killed.join("report.json")).unwrap();
+    ok(&gam(&["report", &dir]), "gam report");
+    assert_eq!(std::fs::read(killed.join("report.json")).unwrap(), before, "gam report rebuilt another report.json");
+}
