@@ -91,10 +91,13 @@ enum Bench {
     /// Time the vision grounder (with the robot self-filter) on the paper scenarios.
     Grounder(commands::bench::GrounderArgs),
     /// The default suite with and without --record: the overhead of recordings.
-    Record(commands::eval::BenchRecordArgs),
+    Record(commands::eval_bench::BenchRecordArgs),
     /// The MM-DiT head: ms per chunk for the paper and a reduced config, in candle and
     /// (when torch is installed) in PyTorch on the same weights and inputs.
     Head(commands::head::BenchHeadArgs),
+    /// Episodes per second for several --workers counts, on the embedded defaults and
+    /// with a planner answering after a fixed delay.
+    EvalScaling(commands::eval_bench::BenchEvalScalingArgs),
 }
 
 /// Logs to stderr and ignores write errors: a closed stderr (a pipe whose reader left)
@@ -136,8 +139,9 @@ fn main() -> Result<()> {
         Command::Bench { what: Bench::Observation(args) } => commands::bench::observation(args),
         Command::Bench { what: Bench::Planner(args) } => commands::bench::planner(args),
         Command::Bench { what: Bench::Grounder(args) } => commands::bench::grounder(args),
-        Command::Bench { what: Bench::Record(args) } => commands::eval::bench_record(args),
+        Command::Bench { what: Bench::Record(args) } => commands::eval_bench::bench_record(args),
         Command::Bench { what: Bench::Head(args) } => commands::head::bench(args),
+        Command::Bench { what: Bench::EvalScaling(args) } => commands::eval_bench::bench_eval_scaling(args),
         Command::Head { what: HeadCmd::Init(args) } => commands::head::init(args),
         Command::Demo(args) => commands::demo::run(args),
         Command::Eval(args) => commands::eval::eval(args),

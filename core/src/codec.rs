@@ -222,30 +222,65 @@ pub fn decode_bulk<T: DeserializeOwned>(bytes: &[u8]) -> Result<(T, Vec<Blob>), 
     Ok((from_value(value)?, blobs))
 }
 
+/// Little-endian bytes of f32 values: borrowed on a little-endian machine (no copy),
+/// converted otherwise.
+pub fn f32_le_bytes(values: &[f32]) -> std::borrow::Cow<'_, [u8]> {
+    #[cfg(target_endian = "little")]
+    {
+        std::borrow::Cow::Borrowed(bytemuck::cast_slice(values))
+    }
+    #[cfg(not(target_endian = "little"))]
+    {
+        std::borrow::Cow::Owned(values.iter().flat_map(|v| v.to_le_bytes()).collect())
+    }
+}
+
 /// Little-endian bytes of f32 values.
 pub fn f32_to_le_bytes(values: &[f32]) -> Vec<u8> {
-    let mut out = Vec::with_capacity(values.len() * 4);
-    for v in values {
-        out.extend_from_slice(&v.to_le_bytes());
-    }
-    out
+    f32_le_bytes(values).into_owned()
 }
 
-/// f32 values from little-endian bytes (the length must be a multiple of 4).
+/// f32 values from little-endian bytes (a trailing partial value is ignored).
 pub fn f32_from_le_bytes(bytes: &[u8]) -> Vec<f32> {
-    bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
-}
-
-pub fn u16_to_le_bytes(values: &[u16]) -> Vec<u8> {
-    let mut out = Vec::with_capacity(values.len() * 2);
-    for v in values {
-        out.extend_from_slice(&v.to_le_bytes());
+    let whole = &bytes[..bytes.len() / 4 * 4];
+    #[cfg(target_endian = "little")]
+    {
+        bytemuck::pod_collect_to_vec(whole)
     }
-    out
+    #[cfg(not(target_endian = "little"))]
+    {
+        whole.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
+    }
 }
 
+/// Little-endian bytes of u16 values: borrowed on a little-endian machine.
+pub fn u16_le_bytes(values: &[u16]) -> std::borrow::Cow<'_, [u8]> {
+    #[cfg(target_endian = "little")]
+    {
+        std::borrow::Cow::Borrowed(bytemuck::cast_slice(values))
+    }
+    #[cfg(not(target_endian = "little"))]
+    {
+        std::borrow::Cow::Owned(values.iter().flat_map(|v| v.to_le_bytes()).collect())
+    }
+}
+
+/// Little-endian bytes of u16 values.
+pub fn u16_to_le_bytes(values: &[u16]) -> Vec<u8> {
+    u16_le_bytes(values).into_owned()
+}
+
+/// u16 values from little-endian bytes (a trailing odd byte is ignored).
 pub fn u16_from_le_bytes(bytes: &[u8]) -> Vec<u16> {
-    bytes.chunks_exact(2).map(|c| u16::from_le_bytes([c[0], c[1]])).collect()
+    let whole = &bytes[..bytes.len() / 2 * 2];
+    #[cfg(target_endian = "little")]
+    {
+        bytemuck::pod_collect_to_vec(whole)
+    }
+    #[cfg(not(target_endian = "little"))]
+    {
+        whole.chunks_exact(2).map(|c| u16::from_le_bytes([c[0], c[1]])).collect()
+    }
 }
 
 #[cfg(test)]

@@ -58,10 +58,20 @@ impl LabColor {
     }
 }
 
-/// sRGB (8 bit) to linear RGB, 0..1.
+/// sRGB (8 bit) to linear RGB, 0..1: palette's conversion, looked up per channel (it is
+/// per channel, and a table of its 256 results gives the same bits without a `powf` per
+/// pixel).
 pub fn srgb_to_linear(rgb: [u8; 3]) -> [f32; 3] {
-    let l: LinSrgb<f32> = Srgb::new(rgb[0], rgb[1], rgb[2]).into_format::<f32>().into_linear();
-    [l.red, l.green, l.blue]
+    static TABLE: std::sync::OnceLock<[f32; 256]> = std::sync::OnceLock::new();
+    let t = TABLE.get_or_init(|| {
+        let mut t = [0f32; 256];
+        for (v, slot) in (0u8..=255).zip(t.iter_mut()) {
+            let l: LinSrgb<f32> = Srgb::new(v, 0, 0).into_format::<f32>().into_linear();
+            *slot = l.red;
+        }
+        t
+    });
+    [t[usize::from(rgb[0])], t[usize::from(rgb[1])], t[usize::from(rgb[2])]]
 }
 
 /// Linear RGB (0..1, may exceed 1 after white balance) to CIELAB.
@@ -95,6 +105,8 @@ impl WhiteBalance {
     /// brightness is unchanged. Returns the identity when no pixel is used.
     pub fn shades_of_gray(image: &Rgb8Image, p: f32, mut use_pixel: impl FnMut(usize) -> bool) -> Self {
         let lut = linear_lut();
+        // |linear value|^p for each 8-bit value: the same numbers as a powf per pixel.
+        let powed: [f64; 256] = std::array::from_fn(|v| f64::from(lut[v]).powf(f64::from(p)));
         let mut sums = [0f64; 3];
         let mut n = 0usize;
         // Every second pixel in each direction is plenty for a global estimate.
@@ -107,7 +119,7 @@ impl WhiteBalance {
                 }
                 let px = &image.data[i * 3..i * 3 + 3];
                 for k in 0..3 {
-                    sums[k] += f64::from(lut[px[k] as usize]).powf(f64::from(p));
+                    sums[k] += powed[px[k] as usize];
                 }
                 n += 1;
             }
@@ -219,6 +231,16 @@ pub fn hsv_to_rgb(h: f64, s: f64, v: f64) -> [u8; 3] {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_srgb_table_gives_palettes_bits() {
+        for v in 0u8..=255 {
+            let rgb = [v, 255 - v, v / 2];
+            let l: LinSrgb<f32> = Srgb::new(rgb[0], rgb[1], rgb[2]).into_format::<f32>().into_linear();
+            let want = [l.red, l.green, l.blue].map(f32::to_bits);
+            assert_eq!(srgb_to_linear(rgb).map(f32::to_bits), want, "{rgb:?}");
+        }
+    }
 
     #[test]
     fn lab_of_white_and_red() {

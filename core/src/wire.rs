@@ -156,10 +156,16 @@ impl Frame {
     }
 
     pub fn encode(&self) -> Vec<u8> {
+        self.encode_with(true)
+    }
+
+    /// The bulk encoding, with the instance image only when `with_instance` (and the
+    /// frame has one).
+    pub fn encode_with(&self, with_instance: bool) -> Vec<u8> {
         let h = self.rgb.height_px as usize;
         let w = self.rgb.width_px as usize;
-        let depth = codec::f32_to_le_bytes(&self.depth.data);
-        let inst = self.instance.as_ref().map(|i| codec::u16_to_le_bytes(&i.data));
+        let depth = codec::f32_le_bytes(&self.depth.data);
+        let inst = self.instance.as_ref().filter(|_| with_instance).map(|i| codec::u16_le_bytes(&i.data));
         let shape3 = [h, w, 3];
         let shape2 = [h, w];
         let mut blobs = vec![

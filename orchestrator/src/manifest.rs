@@ -181,8 +181,16 @@ impl RunManifest {
     /// Every field where `self` (what a directory recorded) and `now` differ, as
     /// `` `field`: A in the run directory, B now `` lines; `ignore` names top-level fields
     /// left out (a merge ignores `shard`).
+    ///
+    /// A scenario's `source` is not compared (the same file may be reached by another
+    /// path, on another host): its `name` and `sha256` are.
     pub fn differences(&self, now: &Self, ignore: &[&str]) -> Vec<String> {
-        let (Ok(a), Ok(b)) = (serde_json::to_value(self), serde_json::to_value(now)) else {
+        let unsourced = |m: &Self| {
+            let mut m = m.clone();
+            m.scenarios.iter_mut().for_each(|s| s.source.clear());
+            serde_json::to_value(m)
+        };
+        let (Ok(a), Ok(b)) = (unsourced(self), unsourced(now)) else {
             return vec!["the run configurations could not be compared".into()];
         };
         let mut out = Vec::new();
@@ -296,6 +304,7 @@ mod tests {
         b.seed = 3;
         b.scenarios[0].sha256 = "11".into();
         b.shard = Some(Shard { index: 1, count: 2 });
+        b.scenarios[0].source = "/elsewhere/a.toml".into();
         let d = a.differences(&b, &[]);
         assert_eq!(d.len(), 3, "{d:?}");
         assert!(d.iter().any(|l| l == "`seed`: 0 in the run directory, 3 now"), "{d:?}");

@@ -89,6 +89,53 @@ pub trait Planner: Send {
     }
 }
 
+/// Another planner's answers after a fixed delay per selection: a stand-in for a remote
+/// model's latency (`gam serve planner --delay-ms`, `gam bench eval-scaling`). Its name is
+/// the inner planner's.
+pub struct Delayed {
+    inner: Box<dyn Planner>,
+    delay: std::time::Duration,
+}
+
+impl std::fmt::Debug for Delayed {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Delayed").field("inner", &self.inner.name()).field("delay", &self.delay).finish()
+    }
+}
+
+impl Delayed {
+    /// `inner`, answering each selection `delay` after it was asked.
+    pub fn new(inner: Box<dyn Planner>, delay: std::time::Duration) -> Self {
+        Self { inner, delay }
+    }
+}
+
+#[async_trait]
+impl Planner for Delayed {
+    fn name(&self) -> String {
+        self.inner.name()
+    }
+
+    fn needs_instance_ids(&self) -> bool {
+        self.inner.needs_instance_ids()
+    }
+
+    async fn begin_episode(&mut self, episode: &EpisodeInfo) -> Result<(), PlannerError> {
+        self.inner.begin_episode(episode).await
+    }
+
+    async fn select(&mut self, request: &SelectRequest<'_>) -> Result<SelectAnswer, PlannerError> {
+        let until = tokio::time::Instant::now() + self.delay;
+        let answer = self.inner.select(request).await;
+        tokio::time::sleep_until(until).await;
+        answer
+    }
+
+    fn take_transcript(&mut self) -> Vec<serde_json::Value> {
+        self.inner.take_transcript()
+    }
+}
+
 /// Which episode is starting.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct EpisodeInfo {

@@ -207,11 +207,7 @@ fn handle(
     let result: Result<Vec<u8>, ErrorReply> = match kind {
         Kind::Frame => {
             let with_instance = query.parameters().get("instance").is_some_and(|v| v == "true" || v.is_empty());
-            let mut frame = world.frame();
-            if !with_instance {
-                frame.instance = None;
-            }
-            Ok(frame.encode())
+            Ok(world.frame_encoded(with_instance))
         }
         Kind::State => Ok(codec::encode_json(&world.state())),
         Kind::Info => Ok(codec::encode_json(&RobotInfo {
@@ -229,10 +225,11 @@ fn handle(
             if let Err(e) = state_pub.put(bytes).wait() {
                 tracing::warn!(error = %e, "publishing the robot state failed");
             }
-            let mut frame = world.frame();
-            frame.instance = None;
-            if let Err(e) = frame_pub.put(frame.encode()).wait() {
-                tracing::warn!(error = %e, "publishing the frame failed");
+            // Rendered and encoded only for a subscriber: most clients ask for frames.
+            if frame_pub.matching_status().wait().map_or(true, |m| m.matching()) {
+                if let Err(e) = frame_pub.put(world.frame_encoded(false)).wait() {
+                    tracing::warn!(error = %e, "publishing the frame failed");
+                }
             }
             Ok(codec::encode_json(&ExecuteReply {
                 v: PROTOCOL_VERSION,

@@ -5,50 +5,17 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{Context, Result};
-use gam_bus::skill::SkillClient;
-use gam_bus::world::WorldClient;
-use gam_bus::{self as bus, BusConfig};
-use gam_core::keys::KeySpace;
 use gam_orchestrator::episode::EpisodeLine;
-use gam_orchestrator::evaluator::{EvaluatorEnv, Operator};
-use gam_orchestrator::executor::{run_episode, Components, SinkStarter, Trace};
+use gam_orchestrator::executor::{run_episode, Trace};
 use gam_orchestrator::manifest::{RunManifest, Shard};
 use gam_orchestrator::report;
 use gam_orchestrator::run_dir::RunDir;
 use gam_orchestrator::suite::{self, Progress, SuiteRun};
-use gam_planners::PlannerEnv;
-use gam_rerun::{Recorder, RecordingTarget, RECORDING_FILE};
+use gam_rerun::RECORDING_FILE;
 use gam_scenarios::{Scenario, Variant};
-use gam_sim::server::WorldServer;
-use gam_sim::world::{World, WorldConfig};
 
-use super::serve::SkillComponents;
-
-/// Options shared by `run` and `eval`.
-#[derive(Debug, Clone, clap::Args)]
-pub struct RunOptions {
-    /// Planner, `NAME` or `NAME=ARG` (--help lists them).
-    #[arg(long, default_value = "vision", long_help = crate::help::planners())]
-    pub planner: String,
-    /// Evaluator (--help lists them).
-    #[arg(long, default_value = "sim", long_help = crate::help::evaluators())]
-    pub evaluator: String,
-    #[command(flatten)]
-    pub skill: SkillComponents,
-    /// Use a world and skill already serving (connect with --connect) instead of the embedded ones.
-    #[arg(long)]
-    pub external: bool,
-    /// Endpoints of external components: with --external the world and skill; without,
-    /// other services the embedded skill uses (a tracker for `--tracker zenoh=NAME`).
-    #[arg(long = "connect", value_name = "ENDPOINT")]
-    pub connect: Vec<String>,
-    #[arg(long, default_value = "gam/panda")]
-    pub namespace: String,
-    /// Stream every episode live to a running rerun viewer (0.36.x), e.g.
-    /// `rerun+http://127.0.0.1:9876/proxy`; as well as the file when recording to one.
-    #[arg(long, value_name = "URL")]
-    pub rerun_connect: Option<String>,
-}
+pub use super::workers::RunOptions;
+use super::workers::{parse_worker, workers, Standin, WorkerSpec};
 
 #[derive(Debug, clap::Args)]
 pub struct EvalArgs {
@@ -163,162 +130,6 @@ pub fn load_scenarios(paths: &[PathBuf]) -> Result<Vec<Scenario>> {
         out.extend(gam_scenarios::load_path(p).map_err(|e| anyhow::anyhow!("{e}"))?);
     }
     Ok(out)
-}
-
-/// The operator of `--evaluator operator`: a person at this terminal (questions on
-/// stderr, answers from stdin).
-struct TerminalOperator;
-
-impl Operator for TerminalOperator {
-    fn ask(&self, question: &str) -> Result<String, String> {
-        use std::io::{BufRead, Write};
-        let mut err = std::io::stderr();
-        let _ = write!(err, "{question} ");
-        let _ = err.flush();
-        let mut line = String::new();
-        std::io::stdin().lock().read_line(&mut line).map_err(|e| format!("reading the terminal: {e}"))?;
-        Ok(line.trim().to_lowercase())
-    }
-}
-
-/// What the eval process hosts and holds open while it runs: the embedded worlds and
-/// skills, and every session.
-struct Hosted {
-    _worlds: Vec<WorldServer>,
-    _skills: Vec<(gam_bus::skill::SkillServer, Option<gam_bus::tracker::TrackerServer>)>,
-    sessions: Vec<zenoh::Session>,
-}
-
-impl Hosted {
-    async fn close(self) -> Result<()> {
-        for s in self.sessions {
-            s.close().await.map_err(|e| anyhow::anyhow!("closing the zenoh session: {e}"))?;
-        }
-        Ok(())
-    }
-}
-
-/// Where episodes are recorded: to `episodes/<id>/episode.rrd` under `record_dir` and/or
-/// to `--rerun-connect`; `None` when neither.
-fn recording(opts: &RunOptions, record_dir: Option<&Path>, control_period_s: f64) -> Result<Option<SinkStarter>> {
-    let run_dir = record_dir.map(RunDir::new);
-    let connect_url = opts.rerun_connect.clone();
-    if run_dir.is_none() && connect_url.is_none() {
-        return Ok(None);
-    }
-    let robot = gam_core::robot::RobotModel::panda()?;
-    Ok(Some(Box::new(move |episode_id: &str| {
-        let target = RecordingTarget {
-            file: run_dir.as_ref().map(|d| d.episode_dir(episode_id).join(RECORDING_FILE)),
-            connect_url: connect_url.clone(),
-        };
-        let rec = Recorder::start(episode_id, &target, robot.clone(), control_period_s).map_err(|e| e.to_string())?;
-        Ok(Some(Box::new(rec) as Box<dyn gam_memory::EpisodeSubscriber>))
-    })))
-}
-
-/// One world and skill group of `--external --worker namespace=NS,connect=E...`.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct WorkerSpec {
-    pub namespace: String,
-    pub connect: Vec<String>,
-}
-
-/// Parses `namespace=NS,connect=E[,connect=E...]`.
-pub fn parse_worker(spec: &str) -> Result<WorkerSpec> {
-    let mut namespace = None;
-    let mut connect = Vec::new();
-    for part in spec.split(',').map(str::trim).filter(|p| !p.is_empty()) {
-        match part.split_once('=') {
-            Some(("namespace", v)) => namespace = Some(v.to_owned()),
-            Some(("connect", v)) => connect.push(v.to_owned()),
-            _ => anyhow::bail!("--worker `{spec}`: `{part}` is not namespace=NS or connect=ENDPOINT"),
-        }
-    }
-    let namespace = namespace.with_context(|| format!("--worker `{spec}`: namespace=NS is missing"))?;
-    KeySpace::new(&namespace).with_context(|| format!("--worker `{spec}`"))?;
-    Ok(WorkerSpec { namespace, connect })
-}
-
-/// The components of `n` workers: embedded, one world and skill each on one session
-/// (under `<namespace>/w<K>` when n > 1); external, one session per `--worker` group
-/// (or the --connect/--namespace one for a single worker).
-async fn workers(
-    opts: &RunOptions,
-    specs: &[WorkerSpec],
-    n: usize,
-    record_dir: Option<&Path>,
-) -> Result<(Vec<Components>, Hosted)> {
-    if let Some(url) = &opts.rerun_connect {
-        gam_rerun::check_viewer(url)?;
-    }
-    let mut hosted = Hosted { _worlds: Vec::new(), _skills: Vec::new(), sessions: Vec::new() };
-    let mut groups: Vec<(zenoh::Session, KeySpace)> = Vec::with_capacity(n);
-    if opts.external {
-        let specs = if specs.is_empty() {
-            vec![WorkerSpec { namespace: opts.namespace.clone(), connect: opts.connect.clone() }]
-        } else {
-            specs.to_vec()
-        };
-        for spec in specs.iter().take(n) {
-            let session = bus::open(&BusConfig { connect: spec.connect.clone(), ..BusConfig::default() })
-                .await
-                .with_context(|| format!("opening the zenoh session of worker namespace {}", spec.namespace))?;
-            hosted.sessions.push(session.clone());
-            groups.push((session, KeySpace::new(&spec.namespace)?));
-        }
-    } else {
-        let session = bus::open(&BusConfig { connect: opts.connect.clone(), ..BusConfig::default() }).await?;
-        hosted.sessions.push(session.clone());
-        for k in 0..n {
-            let ns = if n == 1 { opts.namespace.clone() } else { format!("{}/w{k}", opts.namespace) };
-            let keys = KeySpace::new(&ns)?;
-            hosted._worlds.push(WorldServer::start(&session, World::new(WorldConfig::panda()?), keys.clone()).await?);
-            hosted._skills.push(super::serve::start_gam_skill(&session, &keys, &opts.skill).await?);
-            groups.push((session.clone(), keys));
-        }
-    }
-    let mut out = Vec::with_capacity(groups.len());
-    for (session, keys) in groups {
-        out.push(components(opts, &session, keys, record_dir).await?);
-    }
-    Ok((out, hosted))
-}
-
-/// One worker's components on `session` under `keys`.
-async fn components(
-    opts: &RunOptions,
-    session: &zenoh::Session,
-    keys: KeySpace,
-    record_dir: Option<&Path>,
-) -> Result<Components> {
-    let ns = keys.namespace().to_owned();
-    let world = WorldClient::new(session.clone(), keys.clone(), gam_core::wire::DEFAULT_CAMERA);
-    world
-        .wait_alive(std::time::Duration::from_secs(30))
-        .await
-        .with_context(|| format!("the world under {ns} is not alive"))?;
-    let info = world.info_or_assumed(super::serve::INFO_TIMEOUT).await.context("asking the world for robot/info")?;
-    let world = world.with_camera(info.camera_name());
-    let skill = SkillClient::new(session.clone(), keys, "gam");
-    skill
-        .wait_alive(std::time::Duration::from_secs(30))
-        .await
-        .with_context(|| format!("the skill under {ns} is not alive"))?;
-    let planner = gam_planners::builtin().build(&opts.planner, &PlannerEnv { world: world.clone() })?;
-    let evaluator = gam_orchestrator::evaluator::builtin()
-        .build(&opts.evaluator, &EvaluatorEnv { operator: std::sync::Arc::new(TerminalOperator) })?;
-    Ok(Components {
-        world,
-        skill,
-        tracker: gam_skills::components::tracker_service_name(&opts.skill.tracker).to_owned(),
-        planner,
-        evaluator,
-        grounder_name: opts.skill.grounder.clone(),
-        robot: gam_core::robot::RobotModel::panda()?,
-        control_period_s: info.control_period_s,
-        recording: recording(opts, record_dir, info.control_period_s)?,
-    })
 }
 
 struct Printer;
@@ -527,11 +338,22 @@ fn manifest(
 /// Runs the planned episodes of `scenarios` (this shard's, those not yet finished when
 /// resuming) with `run`'s components on `--workers` workers into `out`; returns the
 /// report, the episodes run and the wall time.
-fn eval_one(
+pub(crate) fn eval_one(
     scenarios: &[Scenario],
     args: &EvalArgs,
     run: &RunOptions,
     out: &Path,
+) -> Result<(report::Report, usize, f64)> {
+    eval_with(scenarios, args, run, out, None)
+}
+
+/// [`eval_one`], with a stand-in planner hosted in each embedded worker's namespace.
+pub(crate) fn eval_with(
+    scenarios: &[Scenario],
+    args: &EvalArgs,
+    run: &RunOptions,
+    out: &Path,
+    standin: Option<&Standin>,
 ) -> Result<(report::Report, usize, f64)> {
     let shard = args.shard.as_deref().map(Shard::parse).transpose()?;
     let whole = suite::plan(scenarios, args.trials_id, args.trials_ood);
@@ -557,6 +379,12 @@ fn eval_one(
     } else {
         args.workers as usize
     };
+    if n_workers > 1 && run.planner.strip_prefix("zenoh=").is_some_and(|key| key.contains('/')) {
+        anyhow::bail!(
+            "--planner {} with --workers {n_workers}: a served planner answers one episode at a time; use a bare name (zenoh=NAME, resolved in each worker's namespace) and serve one per worker",
+            run.planner
+        );
+    }
     let dir = RunDir::new(out);
     let ids: Vec<String> = plan.iter().map(|p| suite::planned_id(scenarios, p)).collect();
     let (mut writer, done) = if args.resume.is_some() {
@@ -589,7 +417,7 @@ fn eval_one(
     let started = Instant::now();
     let scenarios_arc: std::sync::Arc<[Scenario]> = scenarios.to_vec().into();
     let lines = super::runtime()?.block_on(async {
-        let (workers, hosted) = workers(run, &specs, n_workers, args.record.then_some(out)).await?;
+        let (workers, hosted) = workers(run, &specs, n_workers, args.record.then_some(out), standin).await?;
         let mut progress = Bar::new(plan.len(), workers.len());
         let suite_run = SuiteRun { scenarios: scenarios_arc, plan: &plan, seed: args.seed, done };
         let result = suite::run_suite(suite_run, workers, &mut writer, &|_| Box::new(Quiet), &mut progress).await;
@@ -625,7 +453,8 @@ pub fn run(args: RunArgs) -> Result<()> {
     );
     std::fs::create_dir_all(&args.out)?;
     super::runtime()?.block_on(async {
-        let (mut all, hosted) = workers(&args.run, &[], 1, (!args.no_record).then_some(args.out.as_path())).await?;
+        let (mut all, hosted) =
+            workers(&args.run, &[], 1, (!args.no_record).then_some(args.out.as_path()), None).await?;
         let mut c = all.pop().context("no components were started")?;
         let mut run = run_episode(&trial, &mut c, &mut Printer).await?;
         let rel = RunDir::new(&args.out).save_episode(&mut run)?;
@@ -703,72 +532,5 @@ pub fn scenario(cmd: ScenarioCmd) -> Result<()> {
             }
         }
     }
-    Ok(())
-}
-
-#[derive(Debug, clap::Args)]
-pub struct BenchRecordArgs {
-    /// ID trials per task (the scenarios' counts when absent: the default suite).
-    #[arg(long)]
-    pub trials_id: Option<u32>,
-    /// OOD trials per task (the scenarios' counts when absent).
-    #[arg(long)]
-    pub trials_ood: Option<u32>,
-    /// Where the two runs go (`plain/`, `recorded/`).
-    #[arg(long, default_value = "runs/bench-record")]
-    pub out: PathBuf,
-}
-
-/// `gam bench record`: the default suite with and without `--record`, the wall time of
-/// each and the overhead of recording (target: at most 20%).
-#[allow(clippy::print_stdout)]
-pub fn bench_record(args: BenchRecordArgs) -> Result<()> {
-    use clap::Parser as _;
-    let scenarios = load_scenarios(&[])?;
-    #[derive(clap::Parser)]
-    struct Defaults {
-        #[command(flatten)]
-        run: RunOptions,
-    }
-    let run = Defaults::try_parse_from(["gam"])?.run;
-    let mut walls = Vec::new();
-    for (label, record) in [("plain", false), ("recorded", true)] {
-        let eval_args = EvalArgs {
-            scenarios: Vec::new(),
-            run: run.clone(),
-            trials_id: args.trials_id,
-            trials_ood: args.trials_ood,
-            seed: 0,
-            out: args.out.join(label),
-            ablation: false,
-            record,
-            workers: 1,
-            worker: Vec::new(),
-            shard: None,
-            resume: None,
-            seeds: Vec::new(),
-        };
-        let (_, n, wall_s) = eval_one(&scenarios, &eval_args, &run, &eval_args.out)?;
-        println!("{label}: {n} episodes in {wall_s:.1} s wall");
-        walls.push((n, wall_s));
-    }
-    let mut bytes = 0u64;
-    let mut files = 0usize;
-    let episodes = args.out.join("recorded/episodes");
-    for e in std::fs::read_dir(&episodes).with_context(|| format!("reading {}", episodes.display()))? {
-        let f = e?.path().join(RECORDING_FILE);
-        if let Ok(m) = std::fs::metadata(&f) {
-            bytes += m.len();
-            files += 1;
-        }
-    }
-    let (n, plain_s) = walls[0];
-    let recorded_s = walls[1].1;
-    let overhead = (recorded_s / plain_s.max(1e-9) - 1.0) * 100.0;
-    println!(
-        "record: {n} episodes, {plain_s:.1} s without --record, {recorded_s:.1} s with: overhead {overhead:+.1}% (target <= 20%); {files} recordings, {:.1} MB in all, {:.2} MB per episode",
-        bytes as f64 / 1e6,
-        bytes as f64 / 1e6 / files.max(1) as f64
-    );
     Ok(())
 }

@@ -3,9 +3,11 @@
 pub mod bench;
 pub mod demo;
 pub mod eval;
+pub mod eval_bench;
 pub mod head;
 pub mod planner;
 pub mod serve;
+pub mod workers;
 
 /// A multi-threaded tokio runtime (zenoh needs one).
 pub fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {

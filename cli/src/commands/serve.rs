@@ -246,6 +246,10 @@ pub struct PlannerArgs {
     /// part of --planner before `=`) by default.
     #[arg(long, value_name = "KEYNAME")]
     pub name: Option<String>,
+    /// Answer each selection this many milliseconds after it was asked (at the earliest):
+    /// a stand-in for a remote model's latency.
+    #[arg(long, default_value_t = 0)]
+    pub delay_ms: u64,
 }
 
 /// `gam serve planner`: any built-in planner on `<ns>/planner/<name>/{begin,select}`.
@@ -264,7 +268,10 @@ pub fn planner(args: PlannerArgs) -> Result<()> {
         let session = bus::open(&bus_config).await.context("opening the zenoh session")?;
         let world = WorldClient::new(session.clone(), keys, "front");
         let env = PlannerEnv { world: world.clone() };
-        let planner = gam_planners::builtin().build(&args.planner, &env)?;
+        let mut planner = gam_planners::builtin().build(&args.planner, &env)?;
+        if args.delay_ms > 0 {
+            planner = Box::new(gam_planners::Delayed::new(planner, std::time::Duration::from_millis(args.delay_ms)));
+        }
         if planner.needs_instance_ids() {
             // A simulator-only planner asks the world's truth: the world must be there.
             world

@@ -161,3 +161,25 @@ fn a_killed_eval_resumes_to_the_same_bytes() {
     ok(&gam(&["report", &dir]), "gam report");
     assert_eq!(std::fs::read(killed.join("report.json")).unwrap(), before, "gam report rebuilt another report.json");
 }
+
+#[test]
+fn seeds_run_the_suite_once_per_seed_and_pool_them() {
+    let d = out_dir("scale-seeds");
+    let sc = scenario("sort_into_bowls.toml");
+    let out =
+        gam(&["eval", &sc, "--trials-id", "1", "--trials-ood", "0", "--seeds", "0,7", "--out", d.to_str().unwrap()]);
+    ok(&out, "--seeds 0,7");
+    let read = |p: PathBuf| -> serde_json::Value { serde_json::from_slice(&std::fs::read(p).unwrap()).unwrap() };
+    for seed in [0, 7] {
+        let run = read(d.join(format!("seed-{seed}/run.json")));
+        assert_eq!(run["seed"], seed);
+        assert_eq!(read(d.join(format!("seed-{seed}/report.json")))["episodes"].as_array().unwrap().len(), 1);
+    }
+    let pooled = read(d.join("report.json"));
+    let seeds: Vec<u64> = pooled["episodes"].as_array().unwrap().iter().map(|e| e["seed"].as_u64().unwrap()).collect();
+    assert_eq!(seeds.len(), 2, "{pooled}");
+    assert_ne!(seeds[0], seeds[1], "the two seeds drew the same episode");
+    assert_eq!(pooled["tasks"][0]["id"]["trials"], 2);
+    let side = std::fs::read_to_string(d.join("seeds.md")).unwrap();
+    assert!(side.contains("`seed-0`") && side.contains("`seed-7`"), "{side}");
+}

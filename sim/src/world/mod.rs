@@ -327,6 +327,20 @@ impl World {
         frame
     }
 
+    /// [`World::frame`], encoded ([`Frame::encode_with`]) straight from the cache, without
+    /// copying the frame first.
+    pub fn frame_encoded(&mut self, with_instance: bool) -> Vec<u8> {
+        if let Some((v, f)) = &self.frame_cache {
+            if *v == self.version {
+                return f.encode_with(with_instance);
+            }
+        }
+        let frame = self.render_now();
+        let bytes = frame.encode_with(with_instance);
+        self.frame_cache = Some((self.version, frame));
+        bytes
+    }
+
     /// Renders the current state now, bypassing the cache (benchmarks).
     pub fn render_now(&mut self) -> Frame {
         let solids = self.solids();

@@ -1,0 +1,235 @@
+//! The components of an eval's workers: the embedded worlds and skills it hosts (one per
+//! worker, under `<namespace>/w<K>` when there are several), or the external groups it
+//! connects to, and each worker's clients, planner, evaluator and recording.
+
+use std::path::Path;
+
+use anyhow::{Context, Result};
+use gam_bus::skill::SkillClient;
+use gam_bus::world::WorldClient;
+use gam_bus::{self as bus, BusConfig};
+use gam_core::keys::KeySpace;
+use gam_orchestrator::evaluator::{EvaluatorEnv, Operator};
+use gam_orchestrator::executor::{Components, SinkStarter};
+use gam_orchestrator::run_dir::RunDir;
+use gam_planners::PlannerEnv;
+use gam_rerun::{Recorder, RecordingTarget, RECORDING_FILE};
+use gam_sim::server::WorldServer;
+use gam_sim::world::{World, WorldConfig};
+
+use super::serve::SkillComponents;
+
+/// Options shared by `run` and `eval`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct RunOptions {
+    /// Planner, `NAME` or `NAME=ARG` (--help lists them).
+    #[arg(long, default_value = "vision", long_help = crate::help::planners())]
+    pub planner: String,
+    /// Evaluator (--help lists them).
+    #[arg(long, default_value = "sim", long_help = crate::help::evaluators())]
+    pub evaluator: String,
+    #[command(flatten)]
+    pub skill: SkillComponents,
+    /// Use a world and skill already serving (connect with --connect) instead of the embedded ones.
+    #[arg(long)]
+    pub external: bool,
+    /// Endpoints of external components: with --external the world and skill; without,
+    /// other services the embedded skill uses (a tracker for `--tracker zenoh=NAME`).
+    #[arg(long = "connect", value_name = "ENDPOINT")]
+    pub connect: Vec<String>,
+    #[arg(long, default_value = "gam/panda")]
+    pub namespace: String,
+    /// Stream every episode live to a running rerun viewer (0.36.x), e.g.
+    /// `rerun+http://127.0.0.1:9876/proxy`; as well as the file when recording to one.
+    #[arg(long, value_name = "URL")]
+    pub rerun_connect: Option<String>,
+}
+
+/// The operator of `--evaluator operator`: a person at this terminal (questions on
+/// stderr, answers from stdin).
+struct TerminalOperator;
+
+impl Operator for TerminalOperator {
+    fn ask(&self, question: &str) -> Result<String, String> {
+        use std::io::{BufRead, Write};
+        let mut err = std::io::stderr();
+        let _ = write!(err, "{question} ");
+        let _ = err.flush();
+        let mut line = String::new();
+        std::io::stdin().lock().read_line(&mut line).map_err(|e| format!("reading the terminal: {e}"))?;
+        Ok(line.trim().to_lowercase())
+    }
+}
+
+/// What the eval process hosts and holds open while it runs: the embedded worlds and
+/// skills, and every session.
+pub(crate) struct Hosted {
+    _worlds: Vec<WorldServer>,
+    _skills: Vec<(gam_bus::skill::SkillServer, Option<gam_bus::tracker::TrackerServer>)>,
+    served: Vec<tokio::task::JoinHandle<Result<(), gam_planners::PlannerError>>>,
+    sessions: Vec<zenoh::Session>,
+}
+
+/// A planner served in every embedded worker's namespace, answering after a fixed delay
+/// (`gam bench eval-scaling`): the workers reach it as `--planner zenoh=<name>`.
+#[derive(Debug, Clone)]
+pub struct Standin {
+    /// The name it is served under.
+    pub name: String,
+    /// The planner behind it, as --planner takes it.
+    pub spec: String,
+    /// How long each selection takes at least.
+    pub delay: std::time::Duration,
+}
+
+impl Hosted {
+    pub(crate) async fn close(self) -> Result<()> {
+        for task in self.served {
+            task.abort();
+        }
+        for s in self.sessions {
+            s.close().await.map_err(|e| anyhow::anyhow!("closing the zenoh session: {e}"))?;
+        }
+        Ok(())
+    }
+}
+
+/// Where episodes are recorded: to `episodes/<id>/episode.rrd` under `record_dir` and/or
+/// to `--rerun-connect`; `None` when neither.
+fn recording(opts: &RunOptions, record_dir: Option<&Path>, control_period_s: f64) -> Result<Option<SinkStarter>> {
+    let run_dir = record_dir.map(RunDir::new);
+    let connect_url = opts.rerun_connect.clone();
+    if run_dir.is_none() && connect_url.is_none() {
+        return Ok(None);
+    }
+    let robot = gam_core::robot::RobotModel::panda()?;
+    Ok(Some(Box::new(move |episode_id: &str| {
+        let target = RecordingTarget {
+            file: run_dir.as_ref().map(|d| d.episode_dir(episode_id).join(RECORDING_FILE)),
+            connect_url: connect_url.clone(),
+        };
+        let rec = Recorder::start(episode_id, &target, robot.clone(), control_period_s).map_err(|e| e.to_string())?;
+        Ok(Some(Box::new(rec) as Box<dyn gam_memory::EpisodeSubscriber>))
+    })))
+}
+
+/// One world and skill group of `--external --worker namespace=NS,connect=E...`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct WorkerSpec {
+    pub namespace: String,
+    pub connect: Vec<String>,
+}
+
+/// Parses `namespace=NS,connect=E[,connect=E...]`.
+pub fn parse_worker(spec: &str) -> Result<WorkerSpec> {
+    let mut namespace = None;
+    let mut connect = Vec::new();
+    for part in spec.split(',').map(str::trim).filter(|p| !p.is_empty()) {
+        match part.split_once('=') {
+            Some(("namespace", v)) => namespace = Some(v.to_owned()),
+            Some(("connect", v)) => connect.push(v.to_owned()),
+            _ => anyhow::bail!("--worker `{spec}`: `{part}` is not namespace=NS or connect=ENDPOINT"),
+        }
+    }
+    let namespace = namespace.with_context(|| format!("--worker `{spec}`: namespace=NS is missing"))?;
+    KeySpace::new(&namespace).with_context(|| format!("--worker `{spec}`"))?;
+    Ok(WorkerSpec { namespace, connect })
+}
+
+/// The components of `n` workers: embedded, one world and skill each on one session
+/// (under `<namespace>/w<K>` when n > 1); external, one session per `--worker` group
+/// (or the --connect/--namespace one for a single worker).
+pub(crate) async fn workers(
+    opts: &RunOptions,
+    specs: &[WorkerSpec],
+    n: usize,
+    record_dir: Option<&Path>,
+    standin: Option<&Standin>,
+) -> Result<(Vec<Components>, Hosted)> {
+    if let Some(url) = &opts.rerun_connect {
+        gam_rerun::check_viewer(url)?;
+    }
+    let mut hosted = Hosted { _worlds: Vec::new(), _skills: Vec::new(), served: Vec::new(), sessions: Vec::new() };
+    let mut groups: Vec<(zenoh::Session, KeySpace)> = Vec::with_capacity(n);
+    if opts.external {
+        let specs = if specs.is_empty() {
+            vec![WorkerSpec { namespace: opts.namespace.clone(), connect: opts.connect.clone() }]
+        } else {
+            specs.to_vec()
+        };
+        for spec in specs.iter().take(n) {
+            let session = bus::open(&BusConfig { connect: spec.connect.clone(), ..BusConfig::default() })
+                .await
+                .with_context(|| format!("opening the zenoh session of worker namespace {}", spec.namespace))?;
+            hosted.sessions.push(session.clone());
+            groups.push((session, KeySpace::new(&spec.namespace)?));
+        }
+    } else {
+        let session = bus::open(&BusConfig { connect: opts.connect.clone(), ..BusConfig::default() }).await?;
+        hosted.sessions.push(session.clone());
+        for k in 0..n {
+            let ns = if n == 1 { opts.namespace.clone() } else { format!("{}/w{k}", opts.namespace) };
+            let keys = KeySpace::new(&ns)?;
+            hosted._worlds.push(WorldServer::start(&session, World::new(WorldConfig::panda()?), keys.clone()).await?);
+            hosted._skills.push(super::serve::start_gam_skill(&session, &keys, &opts.skill).await?);
+            if let Some(st) = standin {
+                let env = PlannerEnv {
+                    world: WorldClient::new(session.clone(), keys.clone(), gam_core::wire::DEFAULT_CAMERA),
+                };
+                let inner = gam_planners::builtin().build(&st.spec, &env)?;
+                let server = gam_planners::remote::PlannerServer::new(
+                    &env,
+                    &st.name,
+                    Box::new(gam_planners::Delayed::new(inner, st.delay)),
+                )?;
+                let alive = server.alive_key();
+                hosted.served.push(tokio::spawn(server.serve()));
+                bus::wait_alive(&session, &alive, std::time::Duration::from_secs(30))
+                    .await
+                    .with_context(|| format!("the stand-in planner under {ns} did not come up"))?;
+            }
+            groups.push((session.clone(), keys));
+        }
+    }
+    let mut out = Vec::with_capacity(groups.len());
+    for (session, keys) in groups {
+        out.push(components(opts, &session, keys, record_dir).await?);
+    }
+    Ok((out, hosted))
+}
+
+/// One worker's components on `session` under `keys`.
+async fn components(
+    opts: &RunOptions,
+    session: &zenoh::Session,
+    keys: KeySpace,
+    record_dir: Option<&Path>,
+) -> Result<Components> {
+    let ns = keys.namespace().to_owned();
+    let world = WorldClient::new(session.clone(), keys.clone(), gam_core::wire::DEFAULT_CAMERA);
+    world
+        .wait_alive(std::time::Duration::from_secs(30))
+        .await
+        .with_context(|| format!("the world under {ns} is not alive"))?;
+    let info = world.info_or_assumed(super::serve::INFO_TIMEOUT).await.context("asking the world for robot/info")?;
+    let world = world.with_camera(info.camera_name());
+    let skill = SkillClient::new(session.clone(), keys, "gam");
+    skill
+        .wait_alive(std::time::Duration::from_secs(30))
+        .await
+        .with_context(|| format!("the skill under {ns} is not alive"))?;
+    let planner = gam_planners::builtin().build(&opts.planner, &PlannerEnv { world: world.clone() })?;
+    let evaluator = gam_orchestrator::evaluator::builtin()
+        .build(&opts.evaluator, &EvaluatorEnv { operator: std::sync::Arc::new(TerminalOperator) })?;
+    Ok(Components {
+        world,
+        skill,
+        tracker: gam_skills::components::tracker_service_name(&opts.skill.tracker).to_owned(),
+        planner,
+        evaluator,
+        grounder_name: opts.skill.grounder.clone(),
+        robot: gam_core::robot::RobotModel::panda()?,
+        control_period_s: info.control_period_s,
+        recording: recording(opts, record_dir, info.control_period_s)?,
+    })
+}
