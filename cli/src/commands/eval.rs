@@ -15,7 +15,7 @@ use gam_rerun::RECORDING_FILE;
 use gam_scenarios::{Scenario, Variant};
 
 pub use super::workers::RunOptions;
-use super::workers::{parse_worker, workers, Standin, WorkerSpec};
+use super::workers::{parse_worker, read_workers_file, workers, Standin, WorkerSpec};
 
 #[derive(Debug, clap::Args)]
 pub struct EvalArgs {
@@ -52,6 +52,11 @@ pub struct EvalArgs {
     /// repeat the option once per worker.
     #[arg(long = "worker", value_name = "namespace=NS,connect=ENDPOINT")]
     pub worker: Vec<String>,
+    /// With --external: the world and skill groups of the workers from a TOML file, one
+    /// `[[worker]]` table each (`namespace = "lab/arm1"`, `connect = ["tcp/HOST:7447"]`),
+    /// before any --worker.
+    #[arg(long, value_name = "FILE")]
+    pub workers_file: Option<PathBuf>,
     /// Run only slice K of N of the plan (the episodes at plan positions i with
     /// i mod N = K-1) into --out; `gam report --merge` joins the slices.
     #[arg(long, value_name = "K/N")]
@@ -287,6 +292,7 @@ fn clone_eval_args(a: &EvalArgs) -> EvalArgs {
         record: a.record,
         workers: a.workers,
         worker: a.worker.clone(),
+        workers_file: a.workers_file.clone(),
         shard: a.shard.clone(),
         resume: a.resume.clone(),
         seeds: a.seeds.clone(),
@@ -360,11 +366,17 @@ pub(crate) fn eval_with(
     let plan: Vec<_> =
         whole.iter().enumerate().filter(|(i, _)| shard.is_none_or(|s| s.contains(*i))).map(|(_, p)| *p).collect();
     let m = manifest(scenarios, args, run, whole.len(), shard);
-    let specs: Vec<WorkerSpec> = args.worker.iter().map(|w| parse_worker(w)).collect::<Result<_>>()?;
+    let mut specs: Vec<WorkerSpec> = match &args.workers_file {
+        Some(f) => read_workers_file(f)?,
+        None => Vec::new(),
+    };
+    for w in &args.worker {
+        specs.push(parse_worker(w)?);
+    }
     let n_workers = if run.external && !specs.is_empty() {
         if args.workers > 1 && args.workers as usize != specs.len() {
             anyhow::bail!(
-                "--workers {} but {} --worker groups: give one --worker per worker",
+                "--workers {} but {} --worker groups: give one group (--worker, or [[worker]] in --workers-file) per worker",
                 args.workers,
                 specs.len()
             );
@@ -372,7 +384,7 @@ pub(crate) fn eval_with(
         specs.len()
     } else if run.external && args.workers > 1 {
         anyhow::bail!(
-            "--external with --workers {} needs {} --worker namespace=NS,connect=ENDPOINT options, one world and skill per worker",
+            "--external with --workers {} needs {} world and skill groups, one per worker: --worker namespace=NS,connect=ENDPOINT or [[worker]] tables in --workers-file",
             args.workers,
             args.workers
         );

@@ -136,6 +136,45 @@ pub fn parse_worker(spec: &str) -> Result<WorkerSpec> {
     Ok(WorkerSpec { namespace, connect })
 }
 
+/// `--workers-file FILE`: one `[[worker]]` table per world and skill group, with
+/// `namespace` (required) and `connect` (a list of endpoints, may be empty). Errors name
+/// the file, line and column.
+pub fn read_workers_file(path: &Path) -> Result<Vec<WorkerSpec>> {
+    #[derive(serde::Deserialize)]
+    #[serde(deny_unknown_fields)]
+    struct File {
+        worker: Vec<Entry>,
+    }
+    #[derive(serde::Deserialize)]
+    #[serde(deny_unknown_fields)]
+    struct Entry {
+        namespace: String,
+        #[serde(default)]
+        connect: Vec<String>,
+    }
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let at = |offset: usize| {
+        let before = &text[..offset.min(text.len())];
+        (before.matches('\n').count() + 1, before.len() - before.rfind('\n').map_or(0, |i| i + 1) + 1)
+    };
+    let file: File = toml::from_str(&text).map_err(|e| {
+        let (line, column) = e.span().map_or((1, 1), |s| at(s.start));
+        anyhow::anyhow!("{}:{line}:{column}: {}", path.display(), e.message().trim())
+    })?;
+    if file.worker.is_empty() {
+        anyhow::bail!("{}: no [[worker]] tables", path.display());
+    }
+    file.worker
+        .into_iter()
+        .enumerate()
+        .map(|(i, w)| {
+            KeySpace::new(&w.namespace)
+                .with_context(|| format!("{}: [[worker]] number {}: namespace", path.display(), i + 1))?;
+            Ok(WorkerSpec { namespace: w.namespace, connect: w.connect })
+        })
+        .collect()
+}
+
 /// The components of `n` workers: embedded, one world and skill each on one session
 /// (under `<namespace>/w<K>` when n > 1); external, one session per `--worker` group
 /// (or the --connect/--namespace one for a single worker).
@@ -232,4 +271,36 @@ async fn components(
         control_period_s: info.control_period_s,
         recording: recording(opts, record_dir, info.control_period_s)?,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn file(name: &str, text: &str) -> std::path::PathBuf {
+        let p = std::env::temp_dir().join(format!("gam-workers-{}-{name}.toml", std::process::id()));
+        std::fs::write(&p, text).unwrap();
+        p
+    }
+
+    #[test]
+    fn worker_groups_from_flags_and_files() {
+        let w = parse_worker("namespace=lab/arm1,connect=tcp/10.0.0.5:7447,connect=tcp/10.0.0.6:7447").unwrap();
+        assert_eq!(w.namespace, "lab/arm1");
+        assert_eq!(w.connect, ["tcp/10.0.0.5:7447", "tcp/10.0.0.6:7447"]);
+        assert!(parse_worker("connect=tcp/1.2.3.4:7447").unwrap_err().to_string().contains("namespace=NS is missing"));
+        let p = file(
+            "ok",
+            "[[worker]]\nnamespace = \"lab/arm1\"\nconnect = [\"tcp/10.0.0.5:7447\"]\n\n[[worker]]\nnamespace = \"lab/arm2\"\n",
+        );
+        let got = read_workers_file(&p).unwrap();
+        assert_eq!(got.len(), 2);
+        assert_eq!(got[1], WorkerSpec { namespace: "lab/arm2".into(), connect: Vec::new() });
+        let p = file("typo", "[[worker]]\nnamespace = \"lab/arm1\"\nconect = []\n");
+        let e = read_workers_file(&p).unwrap_err().to_string();
+        assert!(e.contains(":3:") && e.contains("conect"), "{e}");
+        let p = file("bad-ns", "[[worker]]\nnamespace = \"lab/*\"\n");
+        let e = format!("{:#}", read_workers_file(&p).unwrap_err());
+        assert!(e.contains("[[worker]] number 1: namespace"), "{e}");
+    }
 }

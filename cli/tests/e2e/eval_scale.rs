@@ -183,3 +183,41 @@ fn seeds_run_the_suite_once_per_seed_and_pool_them() {
     let side = std::fs::read_to_string(d.join("seeds.md")).unwrap();
     assert!(side.contains("`seed-0`") && side.contains("`seed-7`"), "{side}");
 }
+
+#[test]
+fn external_workers_each_on_their_own_world_and_skill_give_the_embedded_bytes() {
+    use crate::support::{spawn_skill, spawn_world};
+    let embedded = out_dir("scale-embedded");
+    ok(&eval(&embedded, &[]), "embedded");
+    // Two world + skill groups, each its own pair of processes under its own namespace.
+    let (w1, wp1) = spawn_world("test/scale-ext/a");
+    let (s1, sp1) = spawn_skill("test/scale-ext/a", wp1, &[]);
+    let (w2, wp2) = spawn_world("test/scale-ext/b");
+    let (s2, sp2) = spawn_skill("test/scale-ext/b", wp2, &[]);
+    let group = |ns: &str, ports: [u16; 2]| {
+        format!("namespace={ns},connect=tcp/127.0.0.1:{},connect=tcp/127.0.0.1:{}", ports[0], ports[1])
+    };
+    // The first group from a workers file, the second as --worker.
+    let external = out_dir("scale-external");
+    std::fs::create_dir_all(&external).unwrap();
+    let file = external.with_extension("workers.toml");
+    std::fs::write(
+        &file,
+        format!(
+            "[[worker]]\nnamespace = \"test/scale-ext/a\"\nconnect = [\"tcp/127.0.0.1:{wp1}\", \"tcp/127.0.0.1:{sp1}\"]\n"
+        ),
+    )
+    .unwrap();
+    let g2 = group("test/scale-ext/b", [wp2, sp2]);
+    let f = file.display().to_string();
+    ok(&eval(&external, &["--external", "--workers-file", &f, "--worker", &g2]), "--external with two groups");
+    for f in ["episodes.jsonl", "report.json", "report.md"] {
+        assert!(
+            std::fs::read(embedded.join(f)).unwrap() == std::fs::read(external.join(f)).unwrap(),
+            "{f} differs between the embedded run and two external groups"
+        );
+    }
+    let run: serde_json::Value = serde_json::from_slice(&std::fs::read(external.join("run.json")).unwrap()).unwrap();
+    assert_eq!(run["world"], "external");
+    drop((s1, s2, w1, w2));
+}
