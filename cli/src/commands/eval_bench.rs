@@ -107,10 +107,12 @@ fn default_run_options() -> Result<RunOptions> {
 /// worker count, on the embedded defaults and with a planner that answers after a fixed
 /// delay (the oracle behind `gam_planners::Delayed`, served over zenoh in each worker's
 /// namespace); the speed-up over one worker; and whether every worker count wrote the
-/// same report.json and episodes.jsonl.
+/// same report.json and episodes.jsonl; also the CPU-seconds per episode and the ceiling
+/// they put on episodes/s with every core busy.
 #[allow(clippy::print_stdout)]
 pub fn bench_eval_scaling(args: BenchEvalScalingArgs) -> Result<()> {
     let scenarios = load_scenarios(&[])?;
+    let cores = std::thread::available_parallelism().map_or(1, std::num::NonZeroUsize::get);
     let standin = Standin {
         name: "standin".into(),
         spec: "oracle".into(),
@@ -150,7 +152,14 @@ pub fn bench_eval_scaling(args: BenchEvalScalingArgs) -> Result<()> {
                 resume: None,
                 seeds: Vec::new(),
             };
+            let cpu_before = cpu_time::ProcessTime::try_now().context("reading the process CPU time")?;
             let (_, episodes, wall_s) = eval_with(&scenarios, &eval_args, &run, &out, standin)?;
+            let cpu_s = cpu_time::ProcessTime::try_now()
+                .context("reading the process CPU time")?
+                .as_duration()
+                .saturating_sub(cpu_before.as_duration())
+                .as_secs_f64();
+            let cpu_per_episode_s = cpu_s / episodes.max(1) as f64;
             let rate = episodes as f64 / wall_s.max(1e-9);
             let files = (std::fs::read(out.join("report.json"))?, std::fs::read(out.join("episodes.jsonl"))?);
             let speedup = match &first {
@@ -164,7 +173,17 @@ pub fn bench_eval_scaling(args: BenchEvalScalingArgs) -> Result<()> {
                 }
             };
             let target = if n == goal_n { format!(" (goal >= {goal:.1}x)") } else { String::new() };
-            println!("  N={n}: {episodes} episodes in {wall_s:.1} s, {rate:.2} episodes/s, {speedup:.2}x{target}");
+            println!(
+                "  N={n}: {episodes} episodes in {wall_s:.1} s, {rate:.2} episodes/s, {speedup:.2}x{target}; {cpu_per_episode_s:.2} CPU-s per episode"
+            );
+            if let Some((base, _, _)) = first.as_ref().filter(|_| n == counts[0]) {
+                // What the CPU allows at any worker count: all cores busy on episodes.
+                let ceiling = cores as f64 / cpu_per_episode_s.max(1e-9);
+                println!(
+                    "    CPU ceiling on {cores} cores at this CPU per episode: {ceiling:.2} episodes/s, {:.2}x of N={n}",
+                    ceiling / base.max(1e-9)
+                );
+            }
         }
         println!(
             "  report.json and episodes.jsonl identical for N = {}: {}",
