@@ -183,7 +183,11 @@ pub async fn run_suite(
                     .started(worker, &format!("{} {} {}", scenarios[p.scenario].name(), p.variant.as_str(), p.trial));
             }
             WorkerReport::Done { worker, index, result } => {
-                match result.and_then(|line| Ok(out.append_line(&line).map(|()| line)?)) {
+                let written = result.and_then(|line| {
+                    out.append_line(&line)?;
+                    Ok(line)
+                });
+                match written {
                     Ok(line) => {
                         progress.finished(Some(worker), &line);
                         done.insert(ids[index].clone(), line);

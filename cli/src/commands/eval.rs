@@ -17,7 +17,7 @@ use gam_scenarios::{Scenario, Variant};
 pub use super::workers::RunOptions;
 use super::workers::{parse_worker, read_workers_file, workers, Standin, WorkerSpec};
 
-#[derive(Debug, clap::Args)]
+#[derive(Debug, Clone, clap::Args)]
 pub struct EvalArgs {
     /// Scenario files or directories; the four paper scenarios when none.
     pub scenarios: Vec<PathBuf>,
@@ -251,7 +251,7 @@ fn eval_seeds(scenarios: &[Scenario], args: &EvalArgs) -> Result<()> {
     let mut pooled = Vec::new();
     for &seed in &args.seeds {
         let out = args.out.join(format!("seed-{seed}"));
-        let one = EvalArgs { seed, seeds: Vec::new(), ..clone_eval_args(args) };
+        let one = EvalArgs { seed, seeds: Vec::new(), ..args.clone() };
         let (rep, n, wall_s) = eval_one(scenarios, &one, &args.run, &out)?;
         println!("eval seed {seed}: {n} episodes in {wall_s:.1} s wall; results in {}", out.display());
         pooled.extend(RunDir::new(&out).read_episodes()?);
@@ -278,25 +278,6 @@ fn eval_seeds(scenarios: &[Scenario], args: &EvalArgs) -> Result<()> {
         path.display()
     );
     Ok(())
-}
-
-fn clone_eval_args(a: &EvalArgs) -> EvalArgs {
-    EvalArgs {
-        scenarios: a.scenarios.clone(),
-        run: a.run.clone(),
-        trials_id: a.trials_id,
-        trials_ood: a.trials_ood,
-        seed: a.seed,
-        out: a.out.clone(),
-        ablation: a.ablation,
-        record: a.record,
-        workers: a.workers,
-        worker: a.worker.clone(),
-        workers_file: a.workers_file.clone(),
-        shard: a.shard.clone(),
-        resume: a.resume.clone(),
-        seeds: a.seeds.clone(),
-    }
 }
 
 /// What `run.json` records of an eval with `run`'s components.

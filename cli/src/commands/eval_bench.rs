@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use gam_rerun::RECORDING_FILE;
 
-use super::eval::{eval_one, eval_with, load_scenarios, EvalArgs, RunOptions};
+use super::eval::{eval_one, eval_with, load_scenarios, EvalArgs};
 use super::workers::Standin;
 
 #[derive(Debug, clap::Args)]
@@ -26,24 +26,16 @@ pub struct BenchRecordArgs {
 #[allow(clippy::print_stdout)]
 pub fn bench_record(args: BenchRecordArgs) -> Result<()> {
     let scenarios = load_scenarios(&[])?;
-    let run = default_run_options()?;
+    let defaults = default_eval_args()?;
+    let run = defaults.run.clone();
     let mut walls = Vec::new();
     for (label, record) in [("plain", false), ("recorded", true)] {
         let eval_args = EvalArgs {
-            scenarios: Vec::new(),
-            run: run.clone(),
             trials_id: args.trials_id,
             trials_ood: args.trials_ood,
-            seed: 0,
             out: args.out.join(label),
-            ablation: false,
             record,
-            workers: 1,
-            worker: Vec::new(),
-            workers_file: None,
-            shard: None,
-            resume: None,
-            seeds: Vec::new(),
+            ..defaults.clone()
         };
         let (_, n, wall_s) = eval_one(&scenarios, &eval_args, &run, &eval_args.out)?;
         println!("{label}: {n} episodes in {wall_s:.1} s wall");
@@ -92,15 +84,15 @@ pub struct BenchEvalScalingArgs {
     pub out: PathBuf,
 }
 
-/// The defaults of `gam eval`'s component options.
-fn default_run_options() -> Result<RunOptions> {
+/// `gam eval`'s options as they are when none is given.
+fn default_eval_args() -> Result<EvalArgs> {
     use clap::Parser as _;
     #[derive(clap::Parser)]
     struct Defaults {
         #[command(flatten)]
-        run: RunOptions,
+        eval: EvalArgs,
     }
-    Ok(Defaults::try_parse_from(["gam"])?.run)
+    Ok(Defaults::try_parse_from(["gam"])?.eval)
 }
 
 /// `gam bench eval-scaling`: episodes per second of the four built-in tasks for each
@@ -111,6 +103,7 @@ fn default_run_options() -> Result<RunOptions> {
 /// they put on episodes/s with every core busy.
 #[allow(clippy::print_stdout)]
 pub fn bench_eval_scaling(args: BenchEvalScalingArgs) -> Result<()> {
+    let defaults = default_eval_args()?;
     let scenarios = load_scenarios(&[])?;
     let cores = std::thread::available_parallelism().map_or(1, std::num::NonZeroUsize::get);
     let standin = Standin {
@@ -123,7 +116,7 @@ pub fn bench_eval_scaling(args: BenchEvalScalingArgs) -> Result<()> {
         ("standin", "planner answering after a fixed delay", &args.standin_workers, Some(&standin), 6.0, 8),
     ];
     for (label, what, counts, standin, goal, goal_n) in groups {
-        let mut run = default_run_options()?;
+        let mut run = defaults.run.clone();
         if let Some(st) = standin {
             run.planner = format!("zenoh={}", st.name);
         }
@@ -137,20 +130,12 @@ pub fn bench_eval_scaling(args: BenchEvalScalingArgs) -> Result<()> {
         for &n in counts.iter() {
             let out = args.out.join(format!("{label}-w{n}"));
             let eval_args = EvalArgs {
-                scenarios: Vec::new(),
                 run: run.clone(),
                 trials_id: Some(args.trials_id),
                 trials_ood: Some(args.trials_ood),
-                seed: 0,
                 out: out.clone(),
-                ablation: false,
-                record: false,
                 workers: n,
-                worker: Vec::new(),
-                workers_file: None,
-                shard: None,
-                resume: None,
-                seeds: Vec::new(),
+                ..defaults.clone()
             };
             let cpu_before = cpu_time::ProcessTime::try_now().context("reading the process CPU time")?;
             let (_, episodes, wall_s) = eval_with(&scenarios, &eval_args, &run, &out, standin)?;
