@@ -14,8 +14,11 @@ use gam_core::codec;
 use gam_core::keys::KeySpace;
 use gam_core::wire::{
     ActionTarget, EventRequest, ExecuteReply, ExecuteRequest, Frame, Predicate, ResetRequest, RobotInfo, RobotState,
-    SceneSpec, SimEvent, TruthReply, TruthRequest, WorldReply, PROTOCOL_VERSION,
+    SceneSpec, SimEvent, SimInfo, TruthReply, TruthRequest, WorldReply, PROTOCOL_VERSION,
 };
+
+/// How long a world request waits for its reply unless told otherwise.
+pub const DEFAULT_TIMEOUT: Duration = Duration::from_secs(10);
 
 /// Talks to one world (robot + camera, and the simulator keys where served).
 #[derive(Debug, Clone)]
@@ -24,17 +27,37 @@ pub struct WorldClient {
     keys: KeySpace,
     camera: String,
     timeout: Duration,
+    /// How long an execute reply may take (`robot/info.execute_timeout_s`); `timeout`
+    /// when `None`.
+    execute_timeout: Option<Duration>,
 }
 
 impl WorldClient {
     pub fn new(session: Session, keys: KeySpace, camera: &str) -> Self {
-        Self { session, keys, camera: camera.to_owned(), timeout: Duration::from_secs(10) }
+        Self { session, keys, camera: camera.to_owned(), timeout: DEFAULT_TIMEOUT, execute_timeout: None }
     }
 
     /// Sets how long a request may wait for its reply.
     pub fn with_timeout(mut self, timeout: Duration) -> Self {
         self.timeout = timeout;
         self
+    }
+
+    /// Sets how long an execute reply may take (a bridge whose chunks take longer than
+    /// the request timeout says so in `robot/info.execute_timeout_s`).
+    pub fn with_execute_timeout(mut self, timeout: Option<Duration>) -> Self {
+        self.execute_timeout = timeout;
+        self
+    }
+
+    /// The same client set up from what the world says of itself: the camera to look
+    /// through and the execute timeout.
+    pub fn with_info(self, info: &RobotInfo) -> Self {
+        let execute = info
+            .execute_timeout_s
+            .filter(|t| t.is_finite() && *t > 0.0)
+            .map(|t| Duration::from_secs_f64(t).max(self.timeout));
+        self.with_camera(info.camera_name()).with_execute_timeout(execute)
     }
 
     pub fn keys(&self) -> &KeySpace {
@@ -63,6 +86,13 @@ impl WorldClient {
     pub async fn truth(&self, predicates: &[Predicate]) -> Result<TruthReply, BusError> {
         let req = TruthRequest { v: PROTOCOL_VERSION, predicates: predicates.to_vec() };
         bus::query_json(&self.session, &self.keys.sim_truth(), &req, self.timeout).await
+    }
+
+    /// What only a simulator says of itself (`sim/info`).
+    pub async fn sim_info(&self) -> Result<SimInfo, BusError> {
+        let key = self.keys.sim_info();
+        let bytes = bus::query(&self.session, &key, Vec::new(), self.timeout).await?;
+        codec::decode_json(&bytes).map_err(|error| BusError::Decode { key, error })
     }
 
     /// What the world says of itself (`robot/info`).
@@ -112,7 +142,8 @@ impl WorldClient {
     /// Runs a chunk and returns the state after it.
     pub async fn execute(&self, targets: &[ActionTarget]) -> Result<ExecuteReply, BusError> {
         let req = ExecuteRequest { v: PROTOCOL_VERSION, targets: targets.to_vec() };
-        bus::query_json(&self.session, &self.keys.robot_execute(), &req, self.timeout).await
+        let timeout = self.execute_timeout.unwrap_or(self.timeout);
+        bus::query_json(&self.session, &self.keys.robot_execute(), &req, timeout).await
     }
 
     /// The latest frame; `with_instance` asks the simulator for instance ids too.

@@ -44,6 +44,11 @@ enum Command {
         #[command(subcommand)]
         what: HeadCmd,
     },
+    /// The robot: checks before evaluating on it.
+    Robot {
+        #[command(subcommand)]
+        what: RobotCmd,
+    },
     /// Scenario files: JSON schema, validation.
     Scenario {
         #[command(subcommand)]
@@ -69,6 +74,13 @@ enum HeadCmd {
     /// Write a head directory (config.json, model.safetensors, stats.json,
     /// embeddings.json) with random weights, for `--head mmdit=DIR`.
     Init(commands::head::InitArgs),
+}
+
+#[derive(Debug, Subcommand)]
+enum RobotCmd {
+    /// Check the camera calibration the robot advertises against its own silhouette in
+    /// a live frame: print the mismatch and the camera offset, write the overlay PNG.
+    Check(commands::robot::CheckArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -148,6 +160,7 @@ fn main() -> Result<()> {
         Command::Run(args) => commands::eval::run(args),
         Command::Report(args) => commands::eval::report_cmd(args),
         Command::Planner { what: PlannerCmd::Probe(args) } => commands::planner::probe(args),
+        Command::Robot { what: RobotCmd::Check(args) } => commands::robot::check(args),
         Command::Scenario { what } => commands::eval::scenario(what),
     }
 }

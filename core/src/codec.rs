@@ -13,7 +13,12 @@ use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
 /// The protocol version every message carries as `"v"`.
-pub const PROTOCOL_VERSION: u32 = 1;
+pub const PROTOCOL_VERSION: u32 = 2;
+
+/// The oldest version this peer reads. Version 2 only added optional fields and keys
+/// (`RobotInfo`'s description of the robot, `sim/info`), so a version-1 message is read
+/// as version 2 with them absent.
+pub const MIN_PROTOCOL_VERSION: u32 = 1;
 
 /// Magic bytes of a framed message with bulk arrays.
 pub const BULK_MAGIC: &[u8; 4] = b"GAMB";
@@ -74,8 +79,8 @@ pub enum CodecError {
     NotJson(String),
     #[error("message has no protocol version field `v`")]
     MissingVersion,
-    #[error("unsupported protocol version {got} (this peer speaks {expected})")]
-    UnsupportedVersion { got: u64, expected: u32 },
+    #[error("unsupported protocol version {got} (this peer speaks {min} to {max})")]
+    UnsupportedVersion { got: u64, min: u32, max: u32 },
     #[error("field `{field}`: {message}")]
     Schema { field: String, message: String },
     #[error("framed message: {0}")]
@@ -106,8 +111,8 @@ fn check_version(value: &serde_json::Value) -> Result<(), CodecError> {
     match value.get("v") {
         None => Err(CodecError::MissingVersion),
         Some(v) => match v.as_u64() {
-            Some(got) if got == u64::from(PROTOCOL_VERSION) => Ok(()),
-            Some(got) => Err(CodecError::UnsupportedVersion { got, expected: PROTOCOL_VERSION }),
+            Some(got) if (u64::from(MIN_PROTOCOL_VERSION)..=u64::from(PROTOCOL_VERSION)).contains(&got) => Ok(()),
+            Some(got) => Err(CodecError::UnsupportedVersion { got, min: MIN_PROTOCOL_VERSION, max: PROTOCOL_VERSION }),
             None => Err(CodecError::Schema { field: "v".into(), message: "must be an unsigned integer".into() }),
         },
     }

@@ -102,6 +102,22 @@ impl KeySpace {
     pub fn sim_truth(&self) -> String {
         format!("{}/sim/truth", self.ns)
     }
+
+    pub fn sim_info(&self) -> String {
+        format!("{}/sim/info", self.ns)
+    }
+
+    /// The test-only stand-in for the person at a robot: sets a scene up the way
+    /// `sim/reset` does, served only by `gam serve world --no-sim --test-hooks`.
+    pub fn test_reset(&self) -> String {
+        format!("{}/test/reset", self.ns)
+    }
+
+    /// The test-only stand-in for the person performing a scripted event (`sim/event`'s
+    /// payload), served only with `--test-hooks`.
+    pub fn test_event(&self) -> String {
+        format!("{}/test/event", self.ns)
+    }
     /// Liveliness token of a component (`world`, `skill/gam`, `tracker/lk`, ...).
     pub fn alive(&self, component: &str) -> String {
         format!("{}/alive/{component}", self.ns)

@@ -18,6 +18,7 @@ pub mod layout;
 pub mod planner_wire;
 pub mod plugin;
 pub mod robot;
+pub mod robot_info;
 pub mod skill_wire;
 pub mod wire;
 

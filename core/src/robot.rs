@@ -35,6 +35,10 @@ pub enum RobotError {
     OutOfLimits { index: usize, joint: String, value: f64, lower: f64, upper: f64 },
     #[error("joint {index} (`{joint}`): value is not finite")]
     NotFinite { index: usize, joint: String },
+    #[error("the robot's joints are {got}; this model's arm is {expected} (the same names, in URDF order)")]
+    JointNames { expected: String, got: String },
+    #[error("joint `{joint}`: this model allows [{}, {}] rad, the robot [{}, {}] rad: nothing is allowed by both", mine[0], mine[1], theirs[0], theirs[1])]
+    DisjointLimits { joint: String, mine: [f64; 2], theirs: [f64; 2] },
     #[error("inverse kinematics did not converge: {0}")]
     Ik(String),
 }
@@ -96,6 +100,8 @@ struct LinkVisual {
 /// A loaded robot: the `k` chain, the limits and the visual geometry.
 pub struct RobotModel {
     source_name: String,
+    /// The URDF text it was loaded from (served in `robot/info`).
+    xml: std::sync::Arc<str>,
     urdf: urdf_rs::Robot,
     spec: ArmSpec,
     chain: k::Chain<f64>,
@@ -118,7 +124,11 @@ impl Clone for RobotModel {
         // `k` nodes share state through Arc: rebuild the chain so clones pose independently.
         // Provable invariant: the same URDF and spec loaded successfully once.
         #[allow(clippy::expect_used)]
-        Self::from_urdf(self.urdf.clone(), &self.source_name, self.spec.clone()).expect("reloading a loaded URDF")
+        let mut c = Self::from_urdf(self.urdf.clone(), self.xml.clone(), &self.source_name, self.spec.clone())
+            .expect("reloading a loaded URDF");
+        // Limits may have been restricted since loading ([`RobotModel::restrict_limits`]).
+        c.limits.clone_from(&self.limits);
+        c
     }
 }
 
@@ -142,10 +152,15 @@ impl RobotModel {
     pub fn from_urdf_str(xml: &str, source_name: &str, spec: ArmSpec) -> Result<Self, RobotError> {
         let urdf = urdf_rs::read_from_string(xml)
             .map_err(|e| RobotError::Urdf { source_name: source_name.into(), message: e.to_string() })?;
-        Self::from_urdf(urdf, source_name, spec)
+        Self::from_urdf(urdf, xml.into(), source_name, spec)
     }
 
-    fn from_urdf(urdf: urdf_rs::Robot, source_name: &str, spec: ArmSpec) -> Result<Self, RobotError> {
+    fn from_urdf(
+        urdf: urdf_rs::Robot,
+        xml: std::sync::Arc<str>,
+        source_name: &str,
+        spec: ArmSpec,
+    ) -> Result<Self, RobotError> {
         let src = || source_name.to_owned();
         // `k` panics on a mimic that names no joint: check first.
         for j in &urdf.joints {
@@ -225,6 +240,7 @@ impl RobotModel {
         let tcp = k::SerialChain::from_end(tcp_node);
         Ok(Self {
             source_name: source_name.into(),
+            xml,
             urdf,
             spec,
             chain,
@@ -242,6 +258,61 @@ impl RobotModel {
 
     pub fn limits(&self) -> &[JointLimit] {
         &self.limits
+    }
+
+    /// The `name` of the URDF's `<robot>` element.
+    pub fn name(&self) -> &str {
+        &self.urdf.name
+    }
+
+    /// The URDF text the model was loaded from.
+    pub fn urdf_text(&self) -> &str {
+        &self.xml
+    }
+
+    /// Where the URDF came from (a path, or `embedded panda.urdf`).
+    pub fn source_name(&self) -> &str {
+        &self.source_name
+    }
+
+    /// Narrows the arm's limits to those of `robot` (the joints a robot advertises, in
+    /// URDF order): afterwards every limit is the intersection of the two, so that IK,
+    /// paths and clamping stay inside what both the model and the robot allow. The joint
+    /// names must be the arm's, in order. Returns what changed, one line per limit.
+    pub fn restrict_limits(&mut self, robot: &[JointLimit]) -> Result<Vec<String>, RobotError> {
+        let names: Vec<&str> = robot.iter().map(|j| j.name.as_str()).collect();
+        if names != self.spec.arm_joints.iter().map(String::as_str).collect::<Vec<_>>() {
+            return Err(RobotError::JointNames {
+                expected: self.spec.arm_joints.join(", "),
+                got: if names.is_empty() { "none".into() } else { names.join(", ") },
+            });
+        }
+        let mut changes = Vec::new();
+        for (mine, theirs) in self.limits.iter_mut().zip(robot) {
+            let lower = mine.lower_rad.max(theirs.lower_rad);
+            let upper = mine.upper_rad.min(theirs.upper_rad);
+            let velocity = mine.velocity_rad_s.min(theirs.velocity_rad_s);
+            if !(lower < upper && velocity > 0.0 && velocity.is_finite()) {
+                return Err(RobotError::DisjointLimits {
+                    joint: mine.name.clone(),
+                    mine: [mine.lower_rad, mine.upper_rad],
+                    theirs: [theirs.lower_rad, theirs.upper_rad],
+                });
+            }
+            if lower != mine.lower_rad || upper != mine.upper_rad || velocity != mine.velocity_rad_s {
+                changes.push(format!(
+                    "`{}`: [{:.4}, {:.4}] rad, {:.3} rad/s -> [{lower:.4}, {upper:.4}] rad, {velocity:.3} rad/s",
+                    mine.name, mine.lower_rad, mine.upper_rad, mine.velocity_rad_s
+                ));
+                *mine = JointLimit {
+                    name: mine.name.clone(),
+                    lower_rad: lower,
+                    upper_rad: upper,
+                    velocity_rad_s: velocity,
+                };
+            }
+        }
+        Ok(changes)
     }
 
     /// The largest gripper width (both fingers open), metres; 0 without a gripper.

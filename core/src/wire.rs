@@ -7,10 +7,13 @@ use crate::camera::{CameraModel, Intrinsics};
 use crate::codec::{self, Blob, BlobRef, CodecError, DType};
 use crate::geometry::{OrientedBox3, Pose};
 use crate::image::{DepthImage, InstanceImage, Rgb8Image};
-use crate::robot::{JointLimit, ARM_DOF};
+use crate::robot::ARM_DOF;
 
 /// The protocol version every message carries as `"v"` (checked by the codec).
 pub use crate::codec::PROTOCOL_VERSION;
+pub use crate::robot_info::{
+    optional_keys, CameraInfo, Distortion, RobotInfo, SimInfo, UrdfRef, DEFAULT_CAMERA, DEFAULT_CONTROL_PERIOD_S,
+};
 
 /// Instance ids in rendered instance images (simulator only).
 pub mod instance_ids {
@@ -448,49 +451,6 @@ pub struct ObjectTruth {
     /// The cup that covers it.
     pub covered_by: Option<String>,
 }
-
-/// Reply to `<ns>/robot/info`: what a world is, so that clients need not assume it.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct RobotInfo {
-    pub v: u32,
-    /// Seconds per action target (one control step).
-    pub control_period_s: f64,
-    /// The cameras served on `<ns>/camera/<name>/frame`, with their calibration; the
-    /// first is the one the orchestrator and the skill look through.
-    pub cameras: Vec<CameraModel>,
-    /// The arm's joints in URDF order, with position and velocity limits.
-    pub joints: Vec<JointLimit>,
-    /// The widest gripper opening, metres.
-    pub gripper_max_width_m: f64,
-    /// Whether `sim/reset`, `sim/event` (and possibly `sim/truth`) are served.
-    pub simulated: bool,
-}
-
-impl RobotInfo {
-    /// What a client assumes of a world that does not serve `robot/info` (a bridge
-    /// written against an older PROTOCOL.md): control period 0.1 s, camera `front`
-    /// (calibration unknown), joints and gripper unknown.
-    pub fn assumed() -> Self {
-        Self {
-            v: PROTOCOL_VERSION,
-            control_period_s: DEFAULT_CONTROL_PERIOD_S,
-            cameras: Vec::new(),
-            joints: Vec::new(),
-            gripper_max_width_m: 0.0,
-            simulated: true,
-        }
-    }
-
-    /// The name of the camera to look through: the first served, or `front`.
-    pub fn camera_name(&self) -> &str {
-        self.cameras.first().map_or(DEFAULT_CAMERA, |c| c.name.as_str())
-    }
-}
-
-/// The control period assumed of a world that does not say (`robot/info`).
-pub const DEFAULT_CONTROL_PERIOD_S: f64 = 0.1;
-/// The camera name assumed of a world that does not say (`robot/info`).
-pub const DEFAULT_CAMERA: &str = "front";
 
 /// Reply to `sim/reset` and `sim/event`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -99,6 +99,22 @@ pub enum Entry {
         /// Attempts made.
         attempts: u32,
     },
+    /// A person's label of a step (the operator evaluator): what they said, why, who
+    /// and when. The step's outcome follows as a `step_outcome`.
+    OperatorLabel {
+        /// The step.
+        step: String,
+        /// Whether they marked it completed.
+        completed: bool,
+        /// The cause they chose from the report's list, when failed.
+        cause: Option<String>,
+        /// Their free text.
+        note: String,
+        /// The name they entered.
+        who: String,
+        /// When, seconds since the Unix epoch (wall clock).
+        at_unix_s: f64,
+    },
     /// Free text (evictions, operator remarks, ...).
     Note {
         /// The text.
@@ -120,6 +136,7 @@ impl Entry {
             Entry::SkillResult { .. } => "skill_result",
             Entry::Event { .. } => "event",
             Entry::StepOutcome { .. } => "step_outcome",
+            Entry::OperatorLabel { .. } => "operator_label",
             Entry::Note { .. } => "note",
         }
     }
@@ -135,7 +152,8 @@ impl Entry {
             | Entry::SkillGoal { step, .. }
             | Entry::SkillFeedback { step, .. }
             | Entry::SkillResult { step, .. }
-            | Entry::StepOutcome { step, .. } => Some(step),
+            | Entry::StepOutcome { step, .. }
+            | Entry::OperatorLabel { step, .. } => Some(step),
             Entry::Event { .. } | Entry::Note { .. } => None,
         }
     }

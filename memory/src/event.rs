@@ -103,6 +103,44 @@ pub struct SinkReport {
     pub first_error: Option<String>,
 }
 
+/// Several subscribers as one (a recording and an operator page, for one
+/// [`EpisodeStream::subscribe`] slot): each gets every event in order; it wants frames
+/// when any does; closing closes all and reports the failed writes of all, the first
+/// error first.
+#[derive(Debug, Default)]
+pub struct Fanout(pub Vec<Box<dyn EpisodeSubscriber>>);
+
+impl EpisodeSubscriber for Fanout {
+    fn event(&mut self, stamp_s: f64, event: &EpisodeEvent) {
+        for s in &mut self.0 {
+            s.event(stamp_s, event);
+        }
+    }
+
+    fn wants_frames(&self) -> bool {
+        self.0.iter().any(|s| s.wants_frames())
+    }
+
+    fn close(&mut self) -> Result<SinkReport, String> {
+        let mut report = SinkReport::default();
+        let mut died = None;
+        for s in &mut self.0 {
+            match s.close() {
+                Ok(r) => {
+                    report.failed_writes += r.failed_writes;
+                    if report.first_error.is_none() {
+                        report.first_error = r.first_error;
+                    }
+                }
+                Err(e) => {
+                    died.get_or_insert(e);
+                }
+            }
+        }
+        died.map_or(Ok(report), Err)
+    }
+}
+
 /// One episode's event stream: the memory and the subscribers, fed in order.
 ///
 /// For each event the subscribers come first (with the event's stamp), then the memory

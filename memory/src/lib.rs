@@ -68,7 +68,7 @@ use serde::{Deserialize, Serialize};
 use gam_core::wire::{Frame, RobotState};
 
 pub use entry::{ContextRef, Entry, PlannerRequestRecord, RecordedEntry};
-pub use event::{EpisodeEvent, EpisodeStream, EpisodeSubscriber, SinkReport};
+pub use event::{EpisodeEvent, EpisodeStream, EpisodeSubscriber, Fanout, SinkReport};
 pub use persist::{
     depth_from_mm, depth_to_mm, sanitize_label, EpisodeRecord, KeyframeInfo, EPISODE_FILE, FORMAT_VERSION,
     KEYFRAMES_DIR,

@@ -3,8 +3,10 @@
 //! - `sim`: the step's success predicates through the world's `sim/truth` queryable
 //!   (poses at the episode start are remembered for "back where it was"), with the order
 //!   rule of the Uncover task (a later block already uncovered breaks it).
-//! - `operator`: asks a person on the terminal to label each step (and to perform the
-//!   scripted events), for runs on a real robot.
+//! - `operator`: asks a person to label each step, for runs on a real robot. Where the
+//!   world cannot set a scene up or perform a scripted event itself (no `sim/reset`, no
+//!   `sim/event` in its `robot/info.serves`), the person is shown the layout
+//!   ([`crate::layout::Layout`]) and confirms when the table matches.
 //!
 //! The `sim` evaluator also judges every planner selection against the truth (the
 //! instance under a selected point, the place a destination point back-projects to), so
@@ -19,11 +21,12 @@ use async_trait::async_trait;
 use gam_bus::world::WorldClient;
 use gam_core::planner_wire::{SelectAnswer, TargetQuery};
 use gam_core::plugin::{Arg, PluginError, Registry};
-use gam_core::wire::{instance_ids, Frame, ObjectTruth, SimEvent};
+use gam_core::wire::{instance_ids, optional_keys, Frame, ObjectTruth, RobotInfo, SimEvent};
 use gam_scenarios::meaning::{right_target, Achieved, RightTarget, StepCheck};
 use gam_scenarios::{Step, Trial};
 
 use crate::episode::StepCause;
+use crate::layout::{Layout, ViewRenderer};
 
 /// How far (metres) a destination point may land from the place asked for before the
 /// selection counts as wrong.
@@ -53,6 +56,22 @@ pub trait Evaluator: Send + Sync {
     /// The name it was registered under.
     fn name(&self) -> &str;
 
+    /// The optional world keys (`robot/info.serves`) it cannot work without; checked
+    /// before the first episode.
+    fn needs(&self) -> &'static [&'static str] {
+        &[]
+    }
+
+    /// Sets the trial's scene up on a world that cannot reset itself (no `sim/reset`): a
+    /// person is shown the layout and confirms. Evaluators that cannot refuse.
+    async fn set_up(&self, world: &WorldClient, trial: &Trial, episode: &str) -> Result<(), EvaluatorError> {
+        let _ = (world, trial, episode);
+        Err(EvaluatorError::Operator(format!(
+            "the world does not serve sim/reset and the `{}` evaluator cannot set a scene up",
+            self.name()
+        )))
+    }
+
     /// Remembers what the start of the episode looked like.
     async fn begin_episode(&mut self, world: &WorldClient) -> Result<(), EvaluatorError>;
 
@@ -75,8 +94,9 @@ pub trait Evaluator: Send + Sync {
         Ok(Vec::new())
     }
 
-    /// Carries out a scripted event: the simulator does it, or a person is asked to.
-    async fn perform(&self, world: &WorldClient, event: &SimEvent) -> Result<(), EvaluatorError>;
+    /// Carries out scripted event `index` of the episode: the simulator does it, or a
+    /// person is asked to.
+    async fn perform(&self, world: &WorldClient, at: &EventAt<'_>) -> Result<(), EvaluatorError>;
 
     /// Whether scored step `iteration` of `step` is completed now, and why not.
     async fn score(
@@ -85,14 +105,95 @@ pub trait Evaluator: Send + Sync {
         trial: &Trial,
         step: &Step,
         iteration: u32,
-    ) -> Result<(bool, Option<StepCause>), EvaluatorError>;
+    ) -> Result<Verdict, EvaluatorError>;
 }
 
-/// A person at the robot: performs scripted events and labels steps. The library never
-/// reads a terminal itself; the CLI hands it one.
+/// An evaluator's word on a step.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Verdict {
+    pub completed: bool,
+    /// Why not, when it knows (the Uncover order rule; the cause a person chose).
+    pub cause: Option<StepCause>,
+    /// The person's label, when a person gave it (recorded in the episode).
+    pub label: Option<Label>,
+}
+
+impl Verdict {
+    /// A verdict without a person's label.
+    pub fn judged(completed: bool, cause: Option<StepCause>) -> Self {
+        Self { completed, cause, label: None }
+    }
+}
+
+/// A person's label of a step.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Label {
+    pub completed: bool,
+    /// The cause chosen from the report's list, when failed.
+    pub cause: Option<StepCause>,
+    /// Free text.
+    pub note: String,
+    /// The name the person gave.
+    pub who: String,
+    /// When, seconds since the Unix epoch.
+    pub at_unix_s: f64,
+}
+
+/// What a person is asked to label.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LabelRequest {
+    pub episode: String,
+    /// The scored step's id (`restore_red`, `clear#2`).
+    pub step: String,
+    /// What the step asked of the robot.
+    pub operation: String,
+}
+
+/// Seconds since the Unix epoch, now.
+pub fn unix_now_s() -> f64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0.0, |d| d.as_secs_f64())
+}
+
+/// A scripted event at the moment the scenario says.
+#[derive(Debug, Clone, Copy)]
+pub struct EventAt<'a> {
+    pub trial: &'a Trial,
+    pub episode: &'a str,
+    /// Its index among the episode's events.
+    pub index: usize,
+    pub event: &'a SimEvent,
+}
+
+/// A person at the robot: sets scenes up, performs scripted events and labels steps. The
+/// library never reads a terminal itself; the CLI hands it one.
 pub trait Operator: Send + Sync {
     /// Asks `question` and returns the answer, trimmed and lower-cased.
     fn ask(&self, question: &str) -> Result<String, String>;
+
+    /// Shows `layout` (what to set up or do) and returns once the person confirms that
+    /// the table matches. By default: its instruction as a question.
+    fn set_up(&self, layout: &Layout) -> Result<(), String> {
+        self.ask(&format!("{}\n{}\nPress Enter when done.", layout.label, layout.instruction)).map(|_| ())
+    }
+
+    /// Asks for the label of a step. By default a yes/no question (`y...` is completed),
+    /// labelled by [`Operator::who`].
+    fn label(&self, request: &LabelRequest) -> Result<Label, String> {
+        let answer = self.ask(&format!("Step `{}` (\"{}\"): completed? [y/n]", request.step, request.operation))?;
+        let completed = answer.starts_with('y');
+        Ok(Label {
+            completed,
+            cause: (!completed).then_some(StepCause::NotAchieved),
+            note: String::new(),
+            who: self.who(),
+            at_unix_s: unix_now_s(),
+        })
+    }
+
+    /// The name labels are recorded under.
+    fn who(&self) -> String {
+        "operator".into()
+    }
 }
 
 /// What an evaluator constructor is given.
@@ -100,6 +201,10 @@ pub trait Operator: Send + Sync {
 pub struct EvaluatorEnv {
     /// Who the `operator` evaluator asks.
     pub operator: Arc<dyn Operator>,
+    /// What the world says of itself (which optional keys it serves).
+    pub info: RobotInfo,
+    /// Renders the robot camera's view of a layout, when the caller has a renderer.
+    pub view: Option<ViewRenderer>,
 }
 
 impl std::fmt::Debug for EvaluatorEnv {
@@ -118,7 +223,12 @@ pub fn builtin() -> Registry<Box<dyn Evaluator>, EvaluatorEnv, EvaluatorError> {
         |_, _| Ok(Box::new(SimEvaluator::default()) as Box<dyn Evaluator>),
     );
     r.register("operator", Arg::None, "a person labels each step and performs the events (a real robot)", |env, _| {
-        Ok(Box::new(OperatorEvaluator { operator: env.operator.clone() }) as Box<dyn Evaluator>)
+        Ok(Box::new(OperatorEvaluator {
+            operator: env.operator.clone(),
+            world_resets: env.info.serves(optional_keys::SIM_RESET),
+            world_performs: env.info.serves(optional_keys::SIM_EVENT),
+            view: env.view.clone(),
+        }) as Box<dyn Evaluator>)
     });
     r
 }
@@ -133,6 +243,10 @@ pub struct SimEvaluator {
 impl Evaluator for SimEvaluator {
     fn name(&self) -> &str {
         "sim"
+    }
+
+    fn needs(&self) -> &'static [&'static str] {
+        &[optional_keys::SIM_RESET, optional_keys::SIM_EVENT, optional_keys::SIM_TRUTH]
     }
 
     async fn begin_episode(&mut self, world: &WorldClient) -> Result<(), EvaluatorError> {
@@ -206,8 +320,8 @@ impl Evaluator for SimEvaluator {
         Ok(verdicts)
     }
 
-    async fn perform(&self, world: &WorldClient, event: &SimEvent) -> Result<(), EvaluatorError> {
-        world.event(event).await?;
+    async fn perform(&self, world: &WorldClient, at: &EventAt<'_>) -> Result<(), EvaluatorError> {
+        world.event(at.event).await?;
         Ok(())
     }
 
@@ -217,21 +331,27 @@ impl Evaluator for SimEvaluator {
         trial: &Trial,
         step: &Step,
         iteration: u32,
-    ) -> Result<(bool, Option<StepCause>), EvaluatorError> {
+    ) -> Result<Verdict, EvaluatorError> {
         let check = StepCheck::new(trial, step, &self.start).map_err(EvaluatorError::Rule)?;
         let values = world.truth(&check.predicates).await?.values;
         Ok(match check.achieved(&values, iteration) {
-            Achieved::Yes => (true, None),
-            Achieved::No => (false, None),
-            Achieved::WrongOrder => (false, Some(StepCause::WrongOrder)),
+            Achieved::Yes => Verdict::judged(true, None),
+            Achieved::No => Verdict::judged(false, None),
+            Achieved::WrongOrder => Verdict::judged(false, Some(StepCause::WrongOrder)),
         })
     }
 }
 
-/// `operator`: a person labels each step and performs the scripted events.
+/// `operator`: a person labels each step, and sets scenes up and performs the scripted
+/// events where the world cannot.
 #[derive(Clone)]
 pub struct OperatorEvaluator {
     operator: Arc<dyn Operator>,
+    /// The world serves `sim/reset` (the executor resets it; nothing to set up).
+    world_resets: bool,
+    /// The world serves `sim/event` (the simulator performs events).
+    world_performs: bool,
+    view: Option<ViewRenderer>,
 }
 
 impl std::fmt::Debug for OperatorEvaluator {
@@ -241,9 +361,9 @@ impl std::fmt::Debug for OperatorEvaluator {
 }
 
 impl OperatorEvaluator {
-    async fn ask(&self, question: String) -> Result<String, EvaluatorError> {
+    async fn show(&self, layout: Layout) -> Result<(), EvaluatorError> {
         let operator = self.operator.clone();
-        tokio::task::spawn_blocking(move || operator.ask(&question))
+        tokio::task::spawn_blocking(move || operator.set_up(&layout))
             .await
             .map_err(|e| EvaluatorError::Operator(e.to_string()))?
             .map_err(EvaluatorError::Operator)
@@ -260,20 +380,44 @@ impl Evaluator for OperatorEvaluator {
         Ok(())
     }
 
-    async fn perform(&self, _world: &WorldClient, event: &SimEvent) -> Result<(), EvaluatorError> {
-        let what = serde_json::to_string(event).unwrap_or_default();
-        self.ask(format!("Please perform this event, then press Enter: {what}")).await.map(|_| ())
+    async fn set_up(&self, _world: &WorldClient, trial: &Trial, episode: &str) -> Result<(), EvaluatorError> {
+        if self.world_resets {
+            return Ok(());
+        }
+        let view = self.view.clone();
+        let layout = Layout::set_up(trial, episode, view.as_ref());
+        self.show(layout).await
+    }
+
+    async fn perform(&self, world: &WorldClient, at: &EventAt<'_>) -> Result<(), EvaluatorError> {
+        if self.world_performs {
+            world.event(at.event).await?;
+            return Ok(());
+        }
+        let layout = Layout::event(at.trial, at.episode, at.index, at.event, self.view.as_ref());
+        self.show(layout).await
     }
 
     async fn score(
         &self,
         _world: &WorldClient,
-        _trial: &Trial,
+        trial: &Trial,
         step: &Step,
-        _iteration: u32,
-    ) -> Result<(bool, Option<StepCause>), EvaluatorError> {
-        let answer = self.ask(format!("Step `{}` (\"{}\"): completed? [y/n]", step.id, step.operation)).await?;
-        let ok = answer.starts_with('y');
-        Ok((ok, (!ok).then_some(StepCause::NotAchieved)))
+        iteration: u32,
+    ) -> Result<Verdict, EvaluatorError> {
+        let request = LabelRequest {
+            episode: crate::episode::episode_id(&trial.task, trial.variant, trial.trial),
+            step: match step.repeat_max {
+                Some(_) => format!("{}#{}", step.id, iteration + 1),
+                None => step.id.clone(),
+            },
+            operation: step.operation.clone(),
+        };
+        let operator = self.operator.clone();
+        let label = tokio::task::spawn_blocking(move || operator.label(&request))
+            .await
+            .map_err(|e| EvaluatorError::Operator(e.to_string()))?
+            .map_err(EvaluatorError::Operator)?;
+        Ok(Verdict { completed: label.completed, cause: label.cause, label: Some(label) })
     }
 }

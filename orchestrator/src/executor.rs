@@ -17,7 +17,7 @@ use gam_core::planner_wire::{ObjectDescription, SelectAnswer};
 use gam_core::skill_wire::{
     FailureCause, FrameRef, LabelledPoint, Outcome, SkillGoal, SkillLimits, SkillTarget, TrackerAck, TrackerReinit,
 };
-use gam_core::wire::PROTOCOL_VERSION;
+use gam_core::wire::{optional_keys, RobotInfo, PROTOCOL_VERSION};
 use gam_memory::{
     ContextRef, Entry, EpisodeEvent, EpisodeMemory, EpisodeStream, EpisodeSubscriber, PlannerRequestRecord,
 };
@@ -41,6 +41,8 @@ pub struct Components {
     pub robot: gam_core::robot::RobotModel,
     /// The world's control period.
     pub control_period_s: f64,
+    /// What the world says of itself: whether it resets itself (`sim/reset`).
+    pub info: RobotInfo,
     /// Starts each episode's recording (a rerun `.rrd`, a viewer); not recorded when `None`.
     pub recording: Option<SinkStarter>,
 }
@@ -144,12 +146,14 @@ fn cause_of(f: FailureCause) -> StepCause {
 async fn apply_events(
     c: &mut Components,
     trial: &Trial,
+    episode: &str,
     when: &EventTime,
     stream: &mut EpisodeStream<'_>,
     at: &str,
 ) -> Result<(), EpisodeError> {
-    for e in trial.events.iter().filter(|e| &e.when == when) {
-        c.evaluator.perform(&c.world, &e.event).await.map_err(|e| EpisodeError::Evaluator(e.to_string()))?;
+    for (index, e) in trial.events.iter().enumerate().filter(|(_, e)| &e.when == when) {
+        let event_at = crate::evaluator::EventAt { trial, episode, index, event: &e.event };
+        c.evaluator.perform(&c.world, &event_at).await.map_err(|e| EpisodeError::Evaluator(e.to_string()))?;
         stream.log(Entry::Event { event: e.event.clone(), at: at.into() });
     }
     Ok(())
@@ -194,21 +198,28 @@ async fn run_episode_in(
     stream: &mut EpisodeStream<'_>,
 ) -> Result<EpisodeLine, EpisodeError> {
     let episode_id = episode_id.to_owned();
-    let reset = c.world.reset(&trial.scene, trial.seed).await?;
-    stream.emit(EpisodeEvent::State(reset.state.clone()));
+    // A world that cannot reset itself (a real robot) has the scene set up by the
+    // evaluator: a person shown the layout.
+    if c.info.serves(optional_keys::SIM_RESET) {
+        c.world.reset(&trial.scene, trial.seed).await?;
+    } else {
+        c.evaluator.set_up(&c.world, trial, &episode_id).await.map_err(|e| EpisodeError::Evaluator(e.to_string()))?;
+    }
+    let start_state = c.world.state().await?;
+    stream.emit(EpisodeEvent::State(start_state.clone()));
     let with_instance = wants_instance_ids(c);
     let frame = c.world.frame(with_instance).await?;
     stream.emit(EpisodeEvent::Keyframe {
         label: gam_memory::labels::START.into(),
         step: None,
         frame,
-        state: reset.state,
+        state: start_state,
     });
     c.evaluator.begin_episode(&c.world).await.map_err(|e| EpisodeError::Evaluator(e.to_string()))?;
     if let Err(e) = c.planner.begin_episode(&gam_planners::EpisodeInfo { id: episode_id.clone() }).await {
         stream.emit(EpisodeEvent::Notice(format!("planner: {e}")));
     }
-    apply_events(c, trial, &EventTime::AfterStart, stream, "start").await?;
+    apply_events(c, trial, &episode_id, &EventTime::AfterStart, stream, "start").await?;
     let objects = trial.object_descriptions();
     let mut lines: Vec<StepLine> = Vec::new();
     let mut done_steps: Vec<(String, bool)> = Vec::new();
@@ -231,19 +242,21 @@ async fn run_episode_in(
             done_steps.push((step.id.clone(), false));
             continue;
         }
-        apply_events(c, trial, &EventTime::BeforeStep(step.id.clone()), stream, &format!("before:{}", step.id)).await?;
+        let before = format!("before:{}", step.id);
+        apply_events(c, trial, &episode_id, &EventTime::BeforeStep(step.id.clone()), stream, &before).await?;
         let mut all_ok = true;
         let mut planner_said_none = false;
         for k in 0..step.scored_count() {
             let id = scored_id(step, k);
             let (completed, cause, attempts) = if planner_said_none {
                 // "Until none": later iterations are scored by the truth alone.
-                let ok = c
+                let v = c
                     .evaluator
                     .score(&c.world, trial, step, k)
                     .await
                     .map_err(|e| EpisodeError::Evaluator(e.to_string()))?;
-                (ok.0, ok.1.or(Some(StepCause::PlannerNone)), 0)
+                log_label(stream, &id, v.label.as_ref());
+                (v.completed, v.cause.or(Some(StepCause::PlannerNone)), 0)
             } else {
                 let r = run_step(trial, step, &id, k, c, stream, &objects).await?;
                 if r.1 == Some(StepCause::PlannerNone) && step.repeat_max.is_some() {
@@ -338,6 +351,20 @@ async fn observe_pose(c: &mut Components) -> Result<(), EpisodeError> {
         c.world.execute(chunk).await?;
     }
     Ok(())
+}
+
+/// Records a person's label of step `id`, if there is one.
+fn log_label(stream: &mut EpisodeStream<'_>, id: &str, label: Option<&crate::evaluator::Label>) {
+    if let Some(l) = label {
+        stream.log(Entry::OperatorLabel {
+            step: id.into(),
+            completed: l.completed,
+            cause: l.cause.map(|c| c.as_str().to_owned()),
+            note: l.note.clone(),
+            who: l.who.clone(),
+            at_unix_s: l.at_unix_s,
+        });
+    }
 }
 
 fn scored_id(step: &Step, k: u32) -> String {
@@ -521,15 +548,19 @@ async fn run_step(
             }
         };
         stream.log(Entry::SkillResult { step: id.into(), result: result.clone() });
-        let (ok, eval_cause) = c
+        let verdict = c
             .evaluator
             .score(&c.world, trial, step, iteration)
             .await
             .map_err(|e| EpisodeError::Evaluator(e.to_string()))?;
-        if ok {
+        log_label(stream, id, verdict.label.as_ref());
+        if verdict.completed {
             return Ok((true, None, attempts));
         }
+        let eval_cause = verdict.cause;
         last_cause = Some(match (result.outcome, result.cause) {
+            // A person who saw the step says why it failed.
+            _ if verdict.label.is_some() && eval_cause.is_some() => eval_cause.unwrap_or(StepCause::NotAchieved),
             // A wrong selection explains whatever followed from it.
             _ if wrong.is_some() => StepCause::PlannerWrong,
             (Outcome::Succeeded, _) => eval_cause.unwrap_or(StepCause::NotAchieved),

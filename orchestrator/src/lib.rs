@@ -10,6 +10,7 @@
 pub mod episode;
 pub mod evaluator;
 pub mod executor;
+pub mod layout;
 pub mod manifest;
 pub mod merge;
 pub mod report;

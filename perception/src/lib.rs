@@ -20,7 +20,14 @@
 //!   rejection, minimum-area rectangle of the footprint (rotating calipers on the convex
 //!   hull), height from the table (or the lowest visible point of an object in the air)
 //!   to the visible top.
+//! - [`calibration`]: the camera-calibration check before a first episode on a real robot
+//!   ([`check_calibration`]): the robot's silhouette at the advertised calibration against
+//!   one live RGB-D frame (the share of its pixels the depth does not confirm), the
+//!   camera's translation error fitted from the measured points near the robot
+//!   (point-to-surface distances to the posed URDF primitives, robust weights), the
+//!   mismatch after correcting it, and an overlay of both silhouette outlines.
 
+pub mod calibration;
 pub mod fit;
 mod params;
 pub mod robot;
@@ -28,6 +35,7 @@ pub mod segment;
 #[cfg(any(test, feature = "test-scenes"))]
 pub mod test_scenes;
 
+pub use calibration::{check_calibration, CalibrationCheck, CalibrationError};
 pub use fit::{convex_hull, fit_box, min_area_caliper, CaliperRect, FitParams, Support};
 pub use params::PerceptionParams;
 pub use robot::{robot_mask, RobotMask, RobotView, DEFAULT_ROBOT_MARGIN_M};

@@ -60,6 +60,12 @@ impl RobotMask {
         self.covered_px
     }
 
+    /// The camera depth (metres) where the ray through pixel `index` (row-major) enters
+    /// the inflated robot; `None` where it misses (or `index` is outside the image).
+    pub fn near_depth_m(&self, index: usize) -> Option<f32> {
+        self.near_depth_m.get(index).copied().filter(|d| d.is_finite())
+    }
+
     /// Whether the ray through pixel `index` (row-major) hits the inflated robot.
     pub fn covers(&self, index: usize) -> bool {
         self.near_depth_m.get(index).is_some_and(|d| d.is_finite())

@@ -338,6 +338,15 @@ impl Writer {
                 );
                 self.text("log/steps", &text, level);
             }
+            Entry::OperatorLabel { step, completed, cause, note, who, .. } => {
+                let text = format!(
+                    "step {step}: labelled {} by {who}{}{}",
+                    if *completed { "completed" } else { "failed" },
+                    cause.as_ref().map(|c| format!(" ({c})")).unwrap_or_default(),
+                    if note.is_empty() { String::new() } else { format!(": {note}") }
+                );
+                self.text("log/steps", &text, rr::TextLogLevel::INFO);
+            }
             Entry::Note { text } => self.text("log/notes", text, rr::TextLogLevel::DEBUG),
         }
     }

@@ -13,8 +13,8 @@ use std::thread::JoinHandle;
 use gam_core::codec::{self, CodecError};
 use gam_core::keys::KeySpace;
 use gam_core::wire::{
-    ErrorCode, ErrorReply, EventRequest, ExecuteReply, ExecuteRequest, ResetRequest, RobotInfo, TruthReply,
-    TruthRequest, WorldReply, PROTOCOL_VERSION,
+    optional_keys, ErrorCode, ErrorReply, EventRequest, ExecuteReply, ExecuteRequest, ResetRequest, RobotInfo, SimInfo,
+    TruthReply, TruthRequest, UrdfRef, WorldReply, PROTOCOL_VERSION,
 };
 use zenoh::query::Query;
 use zenoh::{Session, Wait};
@@ -39,6 +39,7 @@ enum Kind {
     Reset,
     Event,
     Truth,
+    SimInfo,
 }
 
 /// A running world server; dropping it (or [`WorldServer::shutdown`]) stops serving and
@@ -55,15 +56,37 @@ pub struct WorldServer {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct ServeOptions {
     /// Serve `sim/truth` (object poses and predicates). Without it the world answers only
-    /// what a real robot does (frames, state, execute) plus `sim/reset` and `sim/event`,
-    /// so perception that must not read truth can be run against it.
+    /// what a real robot does (frames, state, execute, info) plus `sim/reset`,
+    /// `sim/event` and `sim/info`, so perception that must not read truth can be run
+    /// against it.
     pub truth: bool,
+    /// Serve the `sim/*` keys at all. Without them the world is robot-like: frames,
+    /// state, execute and `robot/info` only, and episodes need a person (an operator
+    /// evaluator) to set the scene up.
+    pub sim: bool,
+    /// Serve `test/reset` and `test/event` (the payloads of `sim/reset` and `sim/event`):
+    /// the stand-in for the person who sets a real table up, for tests of robot-like
+    /// runs. Never listed in `robot/info.serves`.
+    pub test_hooks: bool,
 }
 
 impl Default for ServeOptions {
     fn default() -> Self {
-        Self { truth: true }
+        Self { truth: true, sim: true, test_hooks: false }
     }
+}
+
+/// The optional keys a world served with `options` lists in `robot/info.serves`.
+fn served_keys(options: ServeOptions) -> Vec<String> {
+    if !options.sim {
+        return Vec::new();
+    }
+    let mut keys = vec![optional_keys::SIM_RESET, optional_keys::SIM_EVENT];
+    if options.truth {
+        keys.push(optional_keys::SIM_TRUTH);
+    }
+    keys.push(optional_keys::SIM_INFO);
+    keys.into_iter().map(String::from).collect()
 }
 
 impl WorldServer {
@@ -81,15 +104,26 @@ impl WorldServer {
     ) -> Result<Self, ServerError> {
         let camera = world.camera().name.clone();
         let (tx, rx) = mpsc::channel::<(Kind, Query)>();
-        let routes = [
+        let mut routes = vec![
             (Kind::Frame, keys.camera_frame(&camera)),
             (Kind::State, keys.robot_state()),
             (Kind::Execute, keys.robot_execute()),
             (Kind::Info, keys.robot_info()),
-            (Kind::Reset, keys.sim_reset()),
-            (Kind::Event, keys.sim_event()),
-            (Kind::Truth, keys.sim_truth()),
         ];
+        if options.sim {
+            routes.extend([
+                (Kind::Reset, keys.sim_reset()),
+                (Kind::Event, keys.sim_event()),
+                (Kind::SimInfo, keys.sim_info()),
+            ]);
+            if options.truth {
+                routes.push((Kind::Truth, keys.sim_truth()));
+            }
+        }
+        if options.test_hooks {
+            routes.extend([(Kind::Reset, keys.test_reset()), (Kind::Event, keys.test_event())]);
+        }
+        let info = robot_info(&world, options);
         let declare_err = |key: &str, e: zenoh::Error| ServerError::Declare { key: key.into(), message: e.to_string() };
         let frame_pub = session
             .declare_publisher(keys.camera_frame(&camera))
@@ -98,7 +132,7 @@ impl WorldServer {
         let state_pub =
             session.declare_publisher(keys.robot_state()).await.map_err(|e| declare_err(&keys.robot_state(), e))?;
         let mut queryables = Vec::new();
-        for (kind, key) in routes.into_iter().filter(|(k, _)| options.truth || *k != Kind::Truth) {
+        for (kind, key) in routes {
             let tx = tx.clone();
             let q = session
                 .declare_queryable(key.clone())
@@ -113,7 +147,7 @@ impl WorldServer {
         drop(tx);
         let thread = std::thread::Builder::new()
             .name("gam-world".into())
-            .spawn(move || world_thread(world, rx, frame_pub, state_pub))
+            .spawn(move || world_thread(world, info, rx, frame_pub, state_pub))
             .map_err(|e| ServerError::Thread(e.to_string()))?;
         let alive = keys.alive("world");
         let token = session.liveliness().declare_token(alive.clone()).await.map_err(|e| declare_err(&alive, e))?;
@@ -170,25 +204,48 @@ fn decode<T: serde::de::DeserializeOwned>(query: &Query) -> Result<T, ErrorReply
     codec::decode_json(&bytes).map_err(|e| ErrorReply::from_codec(&e))
 }
 
+/// What `robot/info` says of `world` (fixed for the server's life: the robot, the
+/// camera and the control period do not change while serving).
+fn robot_info(world: &World, options: ServeOptions) -> RobotInfo {
+    let robot = &world.config().robot;
+    let xml = robot.urdf_text();
+    RobotInfo {
+        v: PROTOCOL_VERSION,
+        robot: robot.name().to_owned(),
+        control_period_s: world.control_period_s(),
+        cameras: vec![world.advertised_camera().into()],
+        joints: robot.limits().to_vec(),
+        gripper_min_width_m: 0.0,
+        gripper_max_width_m: robot.max_gripper_width_m(),
+        gripper_speed_m_s: Some(crate::world::GRIPPER_SPEED_M_S),
+        urdf: Some(UrdfRef { sha256: gam_core::robot_info::sha256_hex(xml), text: Some(xml.to_owned()), url: None }),
+        serves: served_keys(options),
+        execute_timeout_s: None,
+        simulated: options.sim,
+    }
+}
+
 fn world_reply(world: &World) -> Vec<u8> {
     codec::encode_json(&WorldReply {
         v: PROTOCOL_VERSION,
         state: world.state(),
         objects: world.objects(),
-        camera: world.camera().clone(),
+        camera: world.advertised_camera(),
         control_period_s: world.control_period_s(),
     })
 }
 
 fn world_thread(
     mut world: World,
+    info: RobotInfo,
     rx: mpsc::Receiver<(Kind, Query)>,
     frame_pub: zenoh::pubsub::Publisher<'static>,
     state_pub: zenoh::pubsub::Publisher<'static>,
 ) {
     while let Ok((kind, query)) = rx.recv() {
-        let outcome =
-            std::panic::catch_unwind(AssertUnwindSafe(|| handle(&mut world, kind, &query, &frame_pub, &state_pub)));
+        let outcome = std::panic::catch_unwind(AssertUnwindSafe(|| {
+            handle(&mut world, &info, kind, &query, &frame_pub, &state_pub)
+        }));
         if outcome.is_err() {
             tracing::error!(?kind, "the world panicked handling a request");
             reply_error(&query, &ErrorReply::new(ErrorCode::Internal, "the world failed handling this request", None));
@@ -199,6 +256,7 @@ fn world_thread(
 
 fn handle(
     world: &mut World,
+    info: &RobotInfo,
     kind: Kind,
     query: &Query,
     frame_pub: &zenoh::pubsub::Publisher<'static>,
@@ -210,13 +268,12 @@ fn handle(
             Ok(world.frame_encoded(with_instance))
         }
         Kind::State => Ok(codec::encode_json(&world.state())),
-        Kind::Info => Ok(codec::encode_json(&RobotInfo {
+        Kind::Info => Ok(codec::encode_json(info)),
+        Kind::SimInfo => Ok(codec::encode_json(&SimInfo {
             v: PROTOCOL_VERSION,
-            control_period_s: world.control_period_s(),
-            cameras: vec![world.camera().clone()],
-            joints: world.config().robot.limits().to_vec(),
-            gripper_max_width_m: world.config().robot.max_gripper_width_m(),
-            simulated: true,
+            engine: format!("gam-sim {}", env!("CARGO_PKG_VERSION")),
+            true_cameras: vec![world.camera().clone()],
+            camera_offset_m: world.config().camera_offset_m,
         })),
         Kind::Execute => decode::<ExecuteRequest>(query).and_then(|req| {
             let steps = world.execute(&req.targets).map_err(|e: WorldError| e.to_reply())?;

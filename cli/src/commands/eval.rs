@@ -15,7 +15,7 @@ use gam_rerun::RECORDING_FILE;
 use gam_scenarios::{Scenario, Variant};
 
 pub use super::workers::RunOptions;
-use super::workers::{parse_worker, read_workers_file, workers, Standin, WorkerSpec};
+use super::workers::{parse_worker, read_workers_file, workers, RunDirs, Standin, WorkerSpec};
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct EvalArgs {
@@ -410,7 +410,9 @@ pub(crate) fn eval_with(
     let started = Instant::now();
     let scenarios_arc: std::sync::Arc<[Scenario]> = scenarios.to_vec().into();
     let lines = super::runtime()?.block_on(async {
-        let (workers, hosted) = workers(run, &specs, n_workers, args.record.then_some(out), standin).await?;
+        let (workers, hosted) =
+            workers(run, &specs, n_workers, RunDirs { out: Some(out), record: args.record.then_some(out) }, standin)
+                .await?;
         let mut progress = Bar::new(plan.len(), workers.len());
         let suite_run = SuiteRun { scenarios: scenarios_arc, plan: &plan, seed: args.seed, done };
         let result = suite::run_suite(suite_run, workers, &mut writer, &|_| Box::new(Quiet), &mut progress).await;
@@ -446,8 +448,14 @@ pub fn run(args: RunArgs) -> Result<()> {
     );
     std::fs::create_dir_all(&args.out)?;
     super::runtime()?.block_on(async {
-        let (mut all, hosted) =
-            workers(&args.run, &[], 1, (!args.no_record).then_some(args.out.as_path()), None).await?;
+        let (mut all, hosted) = workers(
+            &args.run,
+            &[],
+            1,
+            RunDirs { out: Some(&args.out), record: (!args.no_record).then_some(&args.out) },
+            None,
+        )
+        .await?;
         let mut c = all.pop().context("no components were started")?;
         let mut run = run_episode(&trial, &mut c, &mut Printer).await?;
         let rel = RunDir::new(&args.out).save_episode(&mut run)?;

@@ -5,7 +5,9 @@ pub mod demo;
 pub mod eval;
 pub mod eval_bench;
 pub mod head;
+pub mod operator;
 pub mod planner;
+pub mod robot;
 pub mod serve;
 pub mod workers;
 

@@ -23,6 +23,19 @@ pub struct WorldArgs {
     /// sim-truth grounder and tracker, and the sim evaluator then cannot run).
     #[arg(long)]
     pub no_truth: bool,
+    /// Serve no `sim/*` key at all, as a real robot: frames, state, execute and
+    /// `robot/info` only. Episodes then need an operator evaluator to set the scene up.
+    #[arg(long)]
+    pub no_sim: bool,
+    /// Also serve `test/reset` and `test/event` (the payloads of `sim/reset` and
+    /// `sim/event`): the stand-in for the person at the table, for tests of `--no-sim`.
+    #[arg(long)]
+    pub test_hooks: bool,
+    /// Advertise a wrong camera calibration: frame headers and `robot/info` carry the
+    /// camera translated by `x,y,z` metres (base frame); frames are still rendered from
+    /// the true camera (`sim/info` tells it).
+    #[arg(long, value_name = "X,Y,Z", value_parser = parse_xyz, allow_hyphen_values = true)]
+    pub camera_offset_m: Option<[f64; 3]>,
 }
 
 pub fn world(args: WorldArgs) -> Result<()> {
@@ -36,11 +49,13 @@ pub fn world(args: WorldArgs) -> Result<()> {
         args.control_period_s
     );
     config.control_period_s = args.control_period_s;
+    config.camera_offset_m = args.camera_offset_m.unwrap_or([0.0; 3]);
     let keys = args.bus.keys()?;
     let bus_config = args.bus.config(&format!("tcp/127.0.0.1:{}", bus::DEFAULT_PORT));
     super::runtime()?.block_on(async move {
         let session = bus::open(&bus_config).await.context("opening the zenoh session")?;
-        let options = gam_sim::server::ServeOptions { truth: !args.no_truth };
+        let options =
+            gam_sim::server::ServeOptions { truth: !args.no_truth, sim: !args.no_sim, test_hooks: args.test_hooks };
         let server = WorldServer::start_with(&session, World::new(config), keys, options).await?;
         tracing::info!(listen = ?bus_config.listen, connect = ?bus_config.connect, "gam world ready; Ctrl-C stops it");
         tokio::signal::ctrl_c().await.context("waiting for Ctrl-C")?;
@@ -75,12 +90,35 @@ pub struct SkillComponents {
     /// Seed of the grounder's noise and the point sampler.
     #[arg(long, default_value_t = 0)]
     pub skill_seed: u64,
+    /// The robot's URDF for IK, the safety margins and the self-mask, instead of the one
+    /// `robot/info` carries (its SHA-256 must match the advertised one, when there is
+    /// one); joint limits are still narrowed to those `robot/info` advertises.
+    #[arg(long = "urdf", value_name = "FILE")]
+    pub urdf: Option<PathBuf>,
 }
 
 fn parse_xyz(s: &str) -> Result<[f64; 3], String> {
     let v: Vec<f64> =
         s.split(',').map(|p| p.trim().parse::<f64>()).collect::<Result<_, _>>().map_err(|e| format!("`{s}`: {e}"))?;
+    if v.iter().any(|x| !x.is_finite()) {
+        return Err(format!("`{s}`: every number must be finite"));
+    }
     <[f64; 3]>::try_from(v).map_err(|_| format!("`{s}`: expected three numbers x,y,z"))
+}
+
+/// The robot model `who` plans, masks or draws with, from the world's `robot/info` (or
+/// `urdf`), with a warning for everything the world did not say.
+pub fn robot_model(info: &gam_core::wire::RobotInfo, urdf: Option<&std::path::Path>, who: &str) -> Result<RobotModel> {
+    let m = gam_core::robot_info::model_from_info(info, urdf)
+        .with_context(|| format!("{who}: the robot model from robot/info"))?;
+    for a in &m.assumed {
+        tracing::warn!(who, "{a}");
+    }
+    for n in &m.narrowed {
+        tracing::info!(who, "joint limit narrowed to the robot's: {n}");
+    }
+    tracing::debug!(who, source = m.source, robot = m.robot.name(), "robot model");
+    Ok(m.robot)
 }
 
 /// How long a client waits for `robot/info` before it assumes the defaults (a bridge
@@ -109,13 +147,22 @@ pub async fn start_gam_skill(
     config.observation.seed = c.skill_seed;
     // The tracker spec and the head before the world: a bad one fails before anything waits.
     let tracker = components::trackers().build(&c.tracker, &())?;
-    let robot = RobotModel::panda()?;
-    let head = components::heads()
-        .build(&c.head, &HeadEnv { robot: robot.clone(), observation: config.observation.clone() })?;
+    // The --urdf file and the head spec before the world: a bad one fails before anything waits.
+    let provisional = match &c.urdf {
+        Some(path) => RobotModel::from_urdf_file(path, ArmSpec::panda())?,
+        None => RobotModel::panda()?,
+    };
+    let mut head = components::heads()
+        .build(&c.head, &HeadEnv { robot: provisional.clone(), observation: config.observation.clone() })?;
     let world = WorldClient::new(session.clone(), keys.clone(), gam_core::wire::DEFAULT_CAMERA);
     world.wait_alive(std::time::Duration::from_secs(30)).await.context("waiting for the world (robot) to be alive")?;
     let info = world.info_or_assumed(INFO_TIMEOUT).await.context("asking the world for robot/info")?;
-    let world = world.with_camera(info.camera_name());
+    let robot = robot_model(&info, c.urdf.as_deref(), "the skill")?;
+    if robot.urdf_text() != provisional.urdf_text() || robot.limits() != provisional.limits() {
+        head = components::heads()
+            .build(&c.head, &HeadEnv { robot: robot.clone(), observation: config.observation.clone() })?;
+    }
+    let world = world.with_info(&info);
     config.camera = info.camera_name().to_owned();
     config.control_period_s = info.control_period_s;
     let grounder_env = GrounderEnv {

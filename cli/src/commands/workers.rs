@@ -9,7 +9,7 @@ use gam_bus::skill::SkillClient;
 use gam_bus::world::WorldClient;
 use gam_bus::{self as bus, BusConfig};
 use gam_core::keys::KeySpace;
-use gam_orchestrator::evaluator::{EvaluatorEnv, Operator};
+use gam_orchestrator::evaluator::EvaluatorEnv;
 use gam_orchestrator::executor::{Components, SinkStarter};
 use gam_orchestrator::run_dir::RunDir;
 use gam_planners::PlannerEnv;
@@ -43,22 +43,6 @@ pub struct RunOptions {
     /// `rerun+http://127.0.0.1:9876/proxy`; as well as the file when recording to one.
     #[arg(long, value_name = "URL")]
     pub rerun_connect: Option<String>,
-}
-
-/// The operator of `--evaluator operator`: a person at this terminal (questions on
-/// stderr, answers from stdin).
-struct TerminalOperator;
-
-impl Operator for TerminalOperator {
-    fn ask(&self, question: &str) -> Result<String, String> {
-        use std::io::{BufRead, Write};
-        let mut err = std::io::stderr();
-        let _ = write!(err, "{question} ");
-        let _ = err.flush();
-        let mut line = String::new();
-        std::io::stdin().lock().read_line(&mut line).map_err(|e| format!("reading the terminal: {e}"))?;
-        Ok(line.trim().to_lowercase())
-    }
 }
 
 /// What the eval process hosts and holds open while it runs: the embedded worlds and
@@ -96,13 +80,18 @@ impl Hosted {
 
 /// Where episodes are recorded: to `episodes/<id>/episode.rrd` under `record_dir` and/or
 /// to `--rerun-connect`; `None` when neither.
-fn recording(opts: &RunOptions, record_dir: Option<&Path>, control_period_s: f64) -> Result<Option<SinkStarter>> {
+fn recording(
+    opts: &RunOptions,
+    record_dir: Option<&Path>,
+    robot: &gam_core::robot::RobotModel,
+    control_period_s: f64,
+) -> Result<Option<SinkStarter>> {
     let run_dir = record_dir.map(RunDir::new);
     let connect_url = opts.rerun_connect.clone();
     if run_dir.is_none() && connect_url.is_none() {
         return Ok(None);
     }
-    let robot = gam_core::robot::RobotModel::panda()?;
+    let robot = robot.clone();
     Ok(Some(Box::new(move |episode_id: &str| {
         let target = RecordingTarget {
             file: run_dir.as_ref().map(|d| d.episode_dir(episode_id).join(RECORDING_FILE)),
@@ -175,6 +164,14 @@ pub fn read_workers_file(path: &Path) -> Result<Vec<WorkerSpec>> {
         .collect()
 }
 
+/// Where a run writes: its directory (the operator's layouts go under `operator/`),
+/// and where episodes are recorded (`None`: not recorded).
+#[derive(Debug, Clone, Copy, Default)]
+pub(crate) struct RunDirs<'a> {
+    pub out: Option<&'a Path>,
+    pub record: Option<&'a Path>,
+}
+
 /// The components of `n` workers: embedded, one world and skill each on one session
 /// (under `<namespace>/w<K>` when n > 1); external, one session per `--worker` group
 /// (or the --connect/--namespace one for a single worker).
@@ -182,7 +179,7 @@ pub(crate) async fn workers(
     opts: &RunOptions,
     specs: &[WorkerSpec],
     n: usize,
-    record_dir: Option<&Path>,
+    dirs: RunDirs<'_>,
     standin: Option<&Standin>,
 ) -> Result<(Vec<Components>, Hosted)> {
     if let Some(url) = &opts.rerun_connect {
@@ -232,7 +229,7 @@ pub(crate) async fn workers(
     }
     let mut out = Vec::with_capacity(groups.len());
     for (session, keys) in groups {
-        out.push(components(opts, &session, keys, record_dir).await?);
+        out.push(components(opts, &session, keys, dirs).await?);
     }
     Ok((out, hosted))
 }
@@ -242,8 +239,9 @@ async fn components(
     opts: &RunOptions,
     session: &zenoh::Session,
     keys: KeySpace,
-    record_dir: Option<&Path>,
+    dirs: RunDirs<'_>,
 ) -> Result<Components> {
+    let record_dir = dirs.record;
     let ns = keys.namespace().to_owned();
     let world = WorldClient::new(session.clone(), keys.clone(), gam_core::wire::DEFAULT_CAMERA);
     world
@@ -251,15 +249,30 @@ async fn components(
         .await
         .with_context(|| format!("the world under {ns} is not alive"))?;
     let info = world.info_or_assumed(super::serve::INFO_TIMEOUT).await.context("asking the world for robot/info")?;
-    let world = world.with_camera(info.camera_name());
+    let world = world.with_info(&info);
+    let robot = super::serve::robot_model(&info, opts.skill.urdf.as_deref(), "the executor")?;
     let skill = SkillClient::new(session.clone(), keys, "gam");
     skill
         .wait_alive(std::time::Duration::from_secs(30))
         .await
         .with_context(|| format!("the skill under {ns} is not alive"))?;
     let planner = gam_planners::builtin().build(&opts.planner, &PlannerEnv { world: world.clone() })?;
-    let evaluator = gam_orchestrator::evaluator::builtin()
-        .build(&opts.evaluator, &EvaluatorEnv { operator: std::sync::Arc::new(TerminalOperator) })?;
+    let env = EvaluatorEnv {
+        operator: super::operator::terminal_operator(dirs.out),
+        info: info.clone(),
+        view: Some(super::operator::view_renderer(&info, &robot)?),
+    };
+    let evaluator = gam_orchestrator::evaluator::builtin().build(&opts.evaluator, &env)?;
+    let missing: Vec<&str> = evaluator.needs().iter().copied().filter(|k| !info.serves(k)).collect();
+    if !missing.is_empty() {
+        anyhow::bail!(
+            "--evaluator {}: the world under {ns} does not serve {} (robot/info.serves: [{}]); a real robot needs \
+             --evaluator operator",
+            opts.evaluator,
+            missing.join(", "),
+            info.serves.join(", ")
+        );
+    }
     Ok(Components {
         world,
         skill,
@@ -267,9 +280,10 @@ async fn components(
         planner,
         evaluator,
         grounder_name: opts.skill.grounder.clone(),
-        robot: gam_core::robot::RobotModel::panda()?,
+        recording: recording(opts, record_dir, &robot, info.control_period_s)?,
+        robot,
         control_period_s: info.control_period_s,
-        recording: recording(opts, record_dir, info.control_period_s)?,
+        info,
     })
 }
 

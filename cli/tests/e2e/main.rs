@@ -16,6 +16,7 @@ mod planner_over_zenoh;
 mod recording;
 mod remote_grounder;
 mod report_in_browser;
+mod robot_like;
 mod skill_over_zenoh;
 mod tracker_over_zenoh;
 mod vision_without_truth;

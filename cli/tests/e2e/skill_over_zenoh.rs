@@ -221,7 +221,11 @@ async fn goal_cancel_failures_and_bad_goals() {
     let t = Duration::from_secs(10);
     let key = rig.keys.skill_goal("gam");
     let raw_nan = r#"{"v":1,"goal_id":"n","operation":"pick","targets":[{"role":"object","frame":{"camera":"front"},"points":[{"x_px":null,"y_px":3.0}]}]}"#;
-    let bad_version = String::from_utf8(codec::encode_json(&ok)).unwrap().replacen("\"v\":1", "\"v\":9", 1);
+    let bad_version = String::from_utf8(codec::encode_json(&ok)).unwrap().replacen(
+        &format!("\"v\":{PROTOCOL_VERSION}"),
+        "\"v\":9",
+        1,
+    );
     for (raw, code, field) in [
         (raw_nan.to_string(), ErrorCode::BadRequest, "targets[0].points[0].x_px"),
         (bad_version, ErrorCode::UnsupportedVersion, "v"),

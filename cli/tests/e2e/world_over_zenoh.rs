@@ -36,10 +36,14 @@ async fn pick_block_into_bowl_across_processes() {
     assert_eq!(info.joints.len(), 7);
     assert_eq!(info.joints[3].name, "panda_joint4");
     assert!((info.gripper_max_width_m - 0.08).abs() < 1e-9);
+    assert_eq!(info.robot, "panda");
+    assert_eq!(info.serves, ["sim/reset", "sim/event", "sim/truth", "sim/info"]);
+    assert_eq!(info.gripper_speed_m_s, Some(0.2));
+    assert!(info.cameras[0].depth_registered && info.cameras[0].distortion == gam_core::wire::Distortion::None);
 
     let scene = gam_sim::scenes::sort_into_bowls();
     let reply = world.reset(&scene, 7).await.unwrap();
-    assert_eq!(info.cameras[0], reply.camera, "robot/info and sim/reset agree on the calibration");
+    assert_eq!(info.cameras[0].model, reply.camera, "robot/info and sim/reset agree on the calibration");
     assert_eq!(reply.objects.len(), scene.objects.len());
     let frame = world.frame(true).await.unwrap();
     assert_eq!((frame.rgb.width_px, frame.rgb.height_px), (640, 480));
@@ -162,7 +166,7 @@ async fn bad_input_gets_error_replies_and_the_world_keeps_serving() {
     let (code, msg, field) =
         remote_code(&bus::query(&session, &keys.sim_truth(), raw.into_bytes(), t).await.unwrap_err());
     assert_eq!(code, ErrorCode::UnsupportedVersion);
-    assert!(msg.contains("version 2"), "{msg}");
+    assert!(msg.contains("version 3") && msg.contains("1 to 2"), "{msg}");
     assert_eq!(field.as_deref(), Some("v"));
     // Not JSON at all.
     let (code, _, _) =

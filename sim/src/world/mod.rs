@@ -44,8 +44,8 @@ const PAD_BEHIND_TCP_M: f64 = 0.045;
 const PAD_HALF_DEPTH_M: f64 = 0.01;
 /// Minimum overlap of pads and object along the approach axis for a hold.
 const MIN_PAD_OVERLAP_M: f64 = 0.008;
-/// Gripper opening and closing speed (width), m/s.
-const GRIPPER_SPEED_M_S: f64 = 0.2;
+/// How fast the gripper opening (the gap between the fingers) changes, closing and opening.
+pub const GRIPPER_SPEED_M_S: f64 = 0.2;
 /// Wall thickness of bowls, cups and bins.
 const BOWL_WALL_M: f64 = 0.006;
 const CUP_WALL_M: f64 = 0.004;
@@ -78,6 +78,10 @@ pub struct WorldConfig {
     pub table: TableSpec,
     /// Simulated seconds per action target.
     pub control_period_s: f64,
+    /// A calibration error to simulate: frame headers (and `robot/info`) carry the camera
+    /// translated by this much in the base frame, metres, while frames are rendered
+    /// from the true camera. Zero: the calibration is right.
+    pub camera_offset_m: [f64; 3],
 }
 
 /// The default calibrated camera: 640x480, 60 degrees horizontal field of view, in front
@@ -104,6 +108,7 @@ impl WorldConfig {
             camera: default_camera(),
             table: default_table(),
             control_period_s: 0.1,
+            camera_offset_m: [0.0; 3],
         })
     }
 }
@@ -263,8 +268,19 @@ impl World {
         &self.config
     }
 
+    /// The camera frames are rendered from (the true calibration).
     pub fn camera(&self) -> &CameraModel {
         &self.camera
+    }
+
+    /// The calibration the world advertises (frame headers, `robot/info`): the true
+    /// camera translated by [`WorldConfig::camera_offset_m`].
+    pub fn advertised_camera(&self) -> CameraModel {
+        let mut c = self.camera.clone();
+        for (t, d) in c.T_base_camera.translation_m.iter_mut().zip(self.config.camera_offset_m) {
+            *t += d;
+        }
+        c
     }
 
     pub fn control_period_s(&self) -> f64 {
@@ -346,14 +362,15 @@ impl World {
         let solids = self.solids();
         let out = self.renderer.render(&self.camera, &self.config.table, &solids, &self.appearance);
         self.frame_seq += 1;
+        let advertised = self.advertised_camera();
         Frame {
             header: FrameHeader {
                 v: PROTOCOL_VERSION,
                 camera: self.camera.name.clone(),
                 seq: self.frame_seq,
                 stamp_s: self.time_s,
-                intrinsics: self.camera.intrinsics,
-                T_base_camera: self.camera.T_base_camera,
+                intrinsics: advertised.intrinsics,
+                T_base_camera: advertised.T_base_camera,
             },
             rgb: out.rgb,
             depth: out.depth,

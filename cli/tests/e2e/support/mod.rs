@@ -82,10 +82,16 @@ pub fn spawn_gam(args: &[&str]) -> ChildGuard {
 /// Starts `gam serve world` listening on a fresh loopback port; returns the child and
 /// the port.
 pub fn spawn_world(namespace: &str) -> (ChildGuard, u16) {
+    spawn_world_with(namespace, &[])
+}
+
+/// [`spawn_world`] with extra arguments (`--no-sim`, `--urdf FILE`, ...).
+pub fn spawn_world_with(namespace: &str, extra: &[&str]) -> (ChildGuard, u16) {
     let port = free_port();
     let listen = format!("tcp/127.0.0.1:{port}");
-    let child = spawn_gam(&["serve", "world", "--listen", &listen, "--namespace", namespace]);
-    (child, port)
+    let mut args = vec!["serve", "world", "--listen", &listen, "--namespace", namespace];
+    args.extend_from_slice(extra);
+    (spawn_gam(&args), port)
 }
 
 /// A client session connected to loopback `port`, once the world there is alive.
