@@ -18,6 +18,8 @@ pub enum EpisodeEvent {
         step: String,
         /// The attempt.
         attempt: u32,
+        /// What the step asks of the robot (its operation).
+        operation: String,
     },
     /// A step is not run: the episode was aborted, or a step it depends on failed.
     StepSkipped {
@@ -276,7 +278,7 @@ mod tests {
             frame: frame(0, 8, 6),
             state: state(0, 0.5),
         });
-        stream.emit(EpisodeEvent::StepStarted { step: "s".into(), attempt: 1 });
+        stream.emit(EpisodeEvent::StepStarted { step: "s".into(), attempt: 1, operation: "pick".into() });
         stream.emit(EpisodeEvent::State(state(1, 1.5)));
         stream.emit(EpisodeEvent::SelectionWrong { step: "s".into(), role: "object".into(), why: "a bowl".into() });
         for k in 1..4 {

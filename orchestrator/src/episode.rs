@@ -45,6 +45,24 @@ pub enum StepCause {
 }
 
 impl StepCause {
+    /// Every cause, in the report's order (the operator page offers them).
+    pub const ALL: [StepCause; 14] = [
+        StepCause::PlannerNone,
+        StepCause::PlannerFailed,
+        StepCause::PlannerWrong,
+        StepCause::TrackerLost,
+        StepCause::TargetNotGrounded,
+        StepCause::GraspMissed,
+        StepCause::Dropped,
+        StepCause::Unreachable,
+        StepCause::Timeout,
+        StepCause::Lost,
+        StepCause::Internal,
+        StepCause::NotAchieved,
+        StepCause::WrongOrder,
+        StepCause::Skipped,
+    ];
+
     pub fn as_str(self) -> &'static str {
         match self {
             StepCause::PlannerNone => "planner-none",

@@ -222,15 +222,24 @@ pub fn builtin() -> Registry<Box<dyn Evaluator>, EvaluatorEnv, EvaluatorError> {
         "the step's success predicates through the world's sim/truth (the default)",
         |_, _| Ok(Box::new(SimEvaluator::default()) as Box<dyn Evaluator>),
     );
-    r.register("operator", Arg::None, "a person labels each step and performs the events (a real robot)", |env, _| {
-        Ok(Box::new(OperatorEvaluator {
-            operator: env.operator.clone(),
-            world_resets: env.info.serves(optional_keys::SIM_RESET),
-            world_performs: env.info.serves(optional_keys::SIM_EVENT),
-            view: env.view.clone(),
-        }) as Box<dyn Evaluator>)
-    });
+    r.register(
+        "operator-web",
+        Arg::None,
+        "as `operator`, on the operator page in a browser (gam eval --http ADDR): live camera with the points, layouts, labels, stop",
+        operator,
+    );
+    r.register("operator", Arg::None, "a person labels each step and performs the events (a real robot)", operator);
     r
+}
+
+/// `operator` and `operator-web`: the same evaluator; the CLI hands each its person.
+fn operator(env: &EvaluatorEnv, _: Option<&str>) -> Result<Box<dyn Evaluator>, EvaluatorError> {
+    Ok(Box::new(OperatorEvaluator {
+        operator: env.operator.clone(),
+        world_resets: env.info.serves(optional_keys::SIM_RESET),
+        world_performs: env.info.serves(optional_keys::SIM_EVENT),
+        view: env.view.clone(),
+    }))
 }
 
 /// `sim`: the world's truth decides (see the module docs).

@@ -388,7 +388,11 @@ async fn run_step(
     let mut last_cause = None;
     while attempts < step.attempts {
         attempts += 1;
-        stream.emit(EpisodeEvent::StepStarted { step: id.into(), attempt: attempts });
+        stream.emit(EpisodeEvent::StepStarted {
+            step: id.into(),
+            attempt: attempts,
+            operation: step.operation.clone(),
+        });
         observe_pose(c).await?;
         let frame = c.world.frame(wants_instance_ids(c)).await?;
         if stream.wants_frames() {
@@ -596,7 +600,7 @@ mod tests {
         let mut stream = EpisodeStream::new(EpisodeMemory::new("ep", gam_memory::MemoryConfig::default()));
         stream.subscribe(Box::new(TraceLines { trace: &mut lines, planner: "vision".into() }));
         stream.emit(EpisodeEvent::Notice("planner: not ready".into()));
-        stream.emit(EpisodeEvent::StepStarted { step: "a".into(), attempt: 1 });
+        stream.emit(EpisodeEvent::StepStarted { step: "a".into(), attempt: 1, operation: "pick".into() });
         stream.log(Entry::PlannerAnswer {
             step: "a".into(),
             answer: SelectAnswer { selections: Vec::new(), raw: "<points/>".into() },

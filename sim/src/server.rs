@@ -53,7 +53,7 @@ pub struct WorldServer {
 }
 
 /// What a world server serves beyond the robot and camera.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ServeOptions {
     /// Serve `sim/truth` (object poses and predicates). Without it the world answers only
     /// what a real robot does (frames, state, execute, info) plus `sim/reset`,
@@ -68,11 +68,15 @@ pub struct ServeOptions {
     /// the stand-in for the person who sets a real table up, for tests of robot-like
     /// runs. Never listed in `robot/info.serves`.
     pub test_hooks: bool,
+    /// Pace executes like a robot: a chunk's reply waits until its simulated duration,
+    /// divided by this factor, has passed on the wall clock (1: real time). `None`: as
+    /// fast as the world computes.
+    pub real_time_factor: Option<f64>,
 }
 
 impl Default for ServeOptions {
     fn default() -> Self {
-        Self { truth: true, sim: true, test_hooks: false }
+        Self { truth: true, sim: true, test_hooks: false, real_time_factor: None }
     }
 }
 
@@ -147,7 +151,7 @@ impl WorldServer {
         drop(tx);
         let thread = std::thread::Builder::new()
             .name("gam-world".into())
-            .spawn(move || world_thread(world, info, rx, frame_pub, state_pub))
+            .spawn(move || world_thread(world, info, options.real_time_factor, rx, frame_pub, state_pub))
             .map_err(|e| ServerError::Thread(e.to_string()))?;
         let alive = keys.alive("world");
         let token = session.liveliness().declare_token(alive.clone()).await.map_err(|e| declare_err(&alive, e))?;
@@ -238,13 +242,14 @@ fn world_reply(world: &World) -> Vec<u8> {
 fn world_thread(
     mut world: World,
     info: RobotInfo,
+    real_time_factor: Option<f64>,
     rx: mpsc::Receiver<(Kind, Query)>,
     frame_pub: zenoh::pubsub::Publisher<'static>,
     state_pub: zenoh::pubsub::Publisher<'static>,
 ) {
     while let Ok((kind, query)) = rx.recv() {
         let outcome = std::panic::catch_unwind(AssertUnwindSafe(|| {
-            handle(&mut world, &info, kind, &query, &frame_pub, &state_pub)
+            handle(&mut world, &info, real_time_factor, kind, &query, &frame_pub, &state_pub)
         }));
         if outcome.is_err() {
             tracing::error!(?kind, "the world panicked handling a request");
@@ -257,6 +262,7 @@ fn world_thread(
 fn handle(
     world: &mut World,
     info: &RobotInfo,
+    real_time_factor: Option<f64>,
     kind: Kind,
     query: &Query,
     frame_pub: &zenoh::pubsub::Publisher<'static>,
@@ -276,7 +282,12 @@ fn handle(
             camera_offset_m: world.config().camera_offset_m,
         })),
         Kind::Execute => decode::<ExecuteRequest>(query).and_then(|req| {
+            let started = std::time::Instant::now();
             let steps = world.execute(&req.targets).map_err(|e: WorldError| e.to_reply())?;
+            if let Some(rtf) = real_time_factor {
+                let chunk = std::time::Duration::from_secs_f64(steps as f64 * world.control_period_s() / rtf);
+                std::thread::sleep(chunk.saturating_sub(started.elapsed()));
+            }
             let state = world.state();
             let bytes = codec::encode_json(&state);
             if let Err(e) = state_pub.put(bytes).wait() {

@@ -206,7 +206,10 @@ pub fn eval(mut args: EvalArgs) -> Result<()> {
         args.out = dir.clone();
     }
     if args.workers > 1 && args.run.evaluator.starts_with("operator") {
-        anyhow::bail!("--evaluator operator asks one person at this terminal: it runs with --workers 1 only");
+        anyhow::bail!(
+            "--evaluator {} asks one person (at this terminal, or on one page): it runs with --workers 1 only",
+            args.run.evaluator
+        );
     }
     let scenarios = load_scenarios(&args.scenarios)?;
     if !args.seeds.is_empty() {

@@ -6,6 +6,7 @@ pub mod eval;
 pub mod eval_bench;
 pub mod head;
 pub mod operator;
+pub mod operator_web;
 pub mod planner;
 pub mod robot;
 pub mod serve;

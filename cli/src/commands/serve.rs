@@ -36,6 +36,10 @@ pub struct WorldArgs {
     /// the true camera (`sim/info` tells it).
     #[arg(long, value_name = "X,Y,Z", value_parser = parse_xyz, allow_hyphen_values = true)]
     pub camera_offset_m: Option<[f64; 3]>,
+    /// Pace executes like a robot: each chunk's reply comes after its simulated duration
+    /// divided by this factor (1: real time); as fast as possible without it.
+    #[arg(long, value_name = "FACTOR")]
+    pub real_time_factor: Option<f64>,
 }
 
 pub fn world(args: WorldArgs) -> Result<()> {
@@ -49,13 +53,20 @@ pub fn world(args: WorldArgs) -> Result<()> {
         args.control_period_s
     );
     config.control_period_s = args.control_period_s;
+    if let Some(f) = args.real_time_factor {
+        anyhow::ensure!(f.is_finite() && f > 0.0, "--real-time-factor must be > 0, got {f}");
+    }
     config.camera_offset_m = args.camera_offset_m.unwrap_or([0.0; 3]);
     let keys = args.bus.keys()?;
     let bus_config = args.bus.config(&format!("tcp/127.0.0.1:{}", bus::DEFAULT_PORT));
     super::runtime()?.block_on(async move {
         let session = bus::open(&bus_config).await.context("opening the zenoh session")?;
-        let options =
-            gam_sim::server::ServeOptions { truth: !args.no_truth, sim: !args.no_sim, test_hooks: args.test_hooks };
+        let options = gam_sim::server::ServeOptions {
+            truth: !args.no_truth,
+            sim: !args.no_sim,
+            test_hooks: args.test_hooks,
+            real_time_factor: args.real_time_factor,
+        };
         let server = WorldServer::start_with(&session, World::new(config), keys, options).await?;
         tracing::info!(listen = ?bus_config.listen, connect = ?bus_config.connect, "gam world ready; Ctrl-C stops it");
         tokio::signal::ctrl_c().await.context("waiting for Ctrl-C")?;

@@ -17,6 +17,7 @@ use gam_rerun::{Recorder, RecordingTarget, RECORDING_FILE};
 use gam_sim::server::WorldServer;
 use gam_sim::world::{World, WorldConfig};
 
+use super::operator_web::WebOperator;
 use super::serve::SkillComponents;
 
 /// Options shared by `run` and `eval`.
@@ -43,6 +44,10 @@ pub struct RunOptions {
     /// `rerun+http://127.0.0.1:9876/proxy`; as well as the file when recording to one.
     #[arg(long, value_name = "URL")]
     pub rerun_connect: Option<String>,
+    /// Where `--evaluator operator-web` serves the operator page (`HOST:PORT`; port 0
+    /// picks a free one, printed at start).
+    #[arg(long, value_name = "ADDR", default_value = "127.0.0.1:8088")]
+    pub http: String,
 }
 
 /// What the eval process hosts and holds open while it runs: the embedded worlds and
@@ -80,25 +85,39 @@ impl Hosted {
 
 /// Where episodes are recorded: to `episodes/<id>/episode.rrd` under `record_dir` and/or
 /// to `--rerun-connect`; `None` when neither.
+/// With an operator page, the page's view of each episode too.
 fn recording(
     opts: &RunOptions,
     record_dir: Option<&Path>,
     robot: &gam_core::robot::RobotModel,
     control_period_s: f64,
+    page: Option<std::sync::Arc<WebOperator>>,
 ) -> Result<Option<SinkStarter>> {
     let run_dir = record_dir.map(RunDir::new);
     let connect_url = opts.rerun_connect.clone();
-    if run_dir.is_none() && connect_url.is_none() {
+    if run_dir.is_none() && connect_url.is_none() && page.is_none() {
         return Ok(None);
     }
+    let record = run_dir.is_some() || connect_url.is_some();
     let robot = robot.clone();
     Ok(Some(Box::new(move |episode_id: &str| {
-        let target = RecordingTarget {
-            file: run_dir.as_ref().map(|d| d.episode_dir(episode_id).join(RECORDING_FILE)),
-            connect_url: connect_url.clone(),
-        };
-        let rec = Recorder::start(episode_id, &target, robot.clone(), control_period_s).map_err(|e| e.to_string())?;
-        Ok(Some(Box::new(rec) as Box<dyn gam_memory::EpisodeSubscriber>))
+        let mut sinks: Vec<Box<dyn gam_memory::EpisodeSubscriber>> = Vec::new();
+        if record {
+            let target = RecordingTarget {
+                file: run_dir.as_ref().map(|d| d.episode_dir(episode_id).join(RECORDING_FILE)),
+                connect_url: connect_url.clone(),
+            };
+            let rec =
+                Recorder::start(episode_id, &target, robot.clone(), control_period_s).map_err(|e| e.to_string())?;
+            sinks.push(Box::new(rec));
+        }
+        if let Some(page) = &page {
+            sinks.push(page.subscriber(episode_id));
+        }
+        Ok(Some(match sinks.len() {
+            1 => sinks.remove(0),
+            _ => Box::new(gam_memory::Fanout(sinks)) as Box<dyn gam_memory::EpisodeSubscriber>,
+        }))
     })))
 }
 
@@ -257,11 +276,16 @@ async fn components(
         .await
         .with_context(|| format!("the skill under {ns} is not alive"))?;
     let planner = gam_planners::builtin().build(&opts.planner, &PlannerEnv { world: world.clone() })?;
-    let env = EvaluatorEnv {
-        operator: super::operator::terminal_operator(dirs.out),
-        info: info.clone(),
-        view: Some(super::operator::view_renderer(&info, &robot)?),
+    let page = if opts.evaluator == "operator-web" {
+        Some(WebOperator::start(&opts.http, world.clone(), "gam", tokio::runtime::Handle::current())?)
+    } else {
+        None
     };
+    let operator: std::sync::Arc<dyn gam_orchestrator::evaluator::Operator> = match &page {
+        Some(p) => p.clone(),
+        None => super::operator::terminal_operator(dirs.out),
+    };
+    let env = EvaluatorEnv { operator, info: info.clone(), view: Some(super::operator::view_renderer(&info, &robot)?) };
     let evaluator = gam_orchestrator::evaluator::builtin().build(&opts.evaluator, &env)?;
     let missing: Vec<&str> = evaluator.needs().iter().copied().filter(|k| !info.serves(k)).collect();
     if !missing.is_empty() {
@@ -280,7 +304,7 @@ async fn components(
         planner,
         evaluator,
         grounder_name: opts.skill.grounder.clone(),
-        recording: recording(opts, record_dir, &robot, info.control_period_s)?,
+        recording: recording(opts, record_dir, &robot, info.control_period_s, page)?,
         robot,
         control_period_s: info.control_period_s,
         info,

@@ -2,6 +2,7 @@
 //! loopback ports, and stop children when a test ends (also when it fails); and a
 //! loopback chat-completions server for the Molmo2 planner ([`chat_server`]).
 
+pub mod browser;
 pub mod chat_server;
 
 use std::net::TcpListener;
