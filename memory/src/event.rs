@@ -265,6 +265,30 @@ mod tests {
         }
     }
 
+    /// Dies on close.
+    #[derive(Debug)]
+    struct Dies;
+
+    impl EpisodeSubscriber for Dies {
+        fn event(&mut self, _: f64, _: &EpisodeEvent) {}
+        fn close(&mut self) -> Result<SinkReport, String> {
+            Err("writer gone".into())
+        }
+    }
+
+    #[test]
+    fn a_fanout_feeds_every_subscriber_and_reports_a_death() {
+        let (a, b) = (Seen::default(), Seen::default());
+        let mut fan = Fanout(vec![Box::new(a.clone()), Box::new(b.clone())]);
+        fan.event(1.5, &EpisodeEvent::State(state(3, 1.5)));
+        assert_eq!(a.0.lock().unwrap().as_slice(), [(1.5, "state".to_owned())]);
+        assert_eq!(b.0.lock().unwrap().as_slice(), [(1.5, "state".to_owned())]);
+        assert!(!fan.wants_frames());
+        assert_eq!(fan.close().unwrap(), SinkReport::default());
+        let mut dying = Fanout(vec![Box::new(a), Box::new(Dies)]);
+        assert_eq!(dying.close().unwrap_err(), "writer gone");
+    }
+
     #[test]
     fn subscribers_see_each_event_then_what_the_memory_derived_from_it() {
         let seen = Seen::default();

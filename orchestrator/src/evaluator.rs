@@ -278,7 +278,9 @@ impl Evaluator for SimEvaluator {
         answer: &SelectAnswer,
     ) -> Result<Vec<(String, Option<String>)>, EvaluatorError> {
         let start = &self.start;
-        let Some(inst) = frame.instance.as_ref() else { return Ok(Vec::new()) };
+        let Some(inst) = frame.instance.as_ref() else {
+            return Err(EvaluatorError::Rule("the frame has no instance ids (the world ignored instance=true)".into()));
+        };
         let now = world.truth(&[]).await?.objects;
         let name_of = |id: u16| -> String {
             match id {

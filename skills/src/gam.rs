@@ -246,6 +246,7 @@ impl Skill for GamSkill {
         };
         let control_period_s = self.config.control_period_s.max(1e-3);
         let mut period = control_period_s;
+        let mut warned_stale = false;
         for chunk in 0..goal.limits.max_chunks {
             let elapsed = started.elapsed().as_secs_f64();
             if ctx.is_cancelled() {
@@ -270,6 +271,19 @@ impl Skill for GamSkill {
                 Ok(s) => s,
                 Err(e) => return internal(&goal, chunk, started, format!("reading the robot state: {e}")),
             };
+            // A frame older than the state by more than a control period shows a robot
+            // that has moved since (PROTOCOL.md, Timing): said once per goal.
+            let stale_s = state.stamp_s - frame.header.stamp_s;
+            if stale_s > period + 1e-6 && !warned_stale {
+                tracing::warn!(
+                    goal_id = goal.goal_id,
+                    frame_stamp_s = frame.header.stamp_s,
+                    state_stamp_s = state.stamp_s,
+                    "the frame is {stale_s:.3} s older than the robot state, more than one control period \
+                     ({period} s): the world serves stale frames, so targets are grounded where they were"
+                );
+                warned_stale = true;
+            }
             let camera = frame.camera();
             let robot_view = Arc::new(RobotView::compute(
                 &mut self_filter,
@@ -355,7 +369,8 @@ impl Skill for GamSkill {
                 prompts: prompts_fb,
                 frame_seq: frame.header.seq,
                 state: reply.state.clone(),
-                executed: executed.to_vec(),
+                // What the robot says it ran: a bridge may stop a chunk early.
+                executed: executed[..(reply.executed_steps as usize).min(executed.len())].to_vec(),
                 clouds: if goal.report_clouds {
                     slots
                         .iter()

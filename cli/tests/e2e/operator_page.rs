@@ -78,9 +78,38 @@ async fn the_operator_page_sets_up_labels_and_stops_an_eval_on_a_robot_like_worl
         assert!(eval.is_running(), "gam eval exited before serving the page");
         tokio::time::sleep(Duration::from_millis(100)).await;
     }
+    // Bad answers get errors naming what was wrong, and change nothing.
+    let post = |path: &'static str, body: Value| {
+        let (client, url) = (client.clone(), format!("{page}{path}"));
+        async move {
+            let r = client.post(url).json(&body).send().await.unwrap();
+            (r.status().as_u16(), r.json::<Value>().await.unwrap())
+        }
+    };
+    let (status, v) = post("api/who", serde_json::json!({"who": "  "})).await;
+    assert_eq!((status, v["error"]["field"].clone()), (400, "who".into()), "{v}");
+    let (status, v) = post("api/confirm", serde_json::json!({"pending": 999})).await;
+    assert!(status == 400 && v["error"]["message"].as_str().unwrap().contains("name"), "{v}");
+    let (status, v) = post("api/label", serde_json::json!({"pending": 1, "completed": false, "cause": "bogus"})).await;
+    assert!(
+        status == 400
+            && v["error"]["field"] == "cause"
+            && v["error"]["message"].as_str().unwrap().contains("grasp-missed"),
+        "{v}"
+    );
+    let (status, v) = post("api/confirm", serde_json::json!({"pending": "x"})).await;
+    assert_eq!((status, v["error"]["field"].clone()), (400, "pending".into()), "{v}");
+
     b.open(&page).await;
     b.type_into("who-input", "Ada").await;
     b.click("who-save").await;
+    let t = Instant::now();
+    while client.get(format!("{page}api/state")).send().await.unwrap().json::<Value>().await.unwrap()["who"] != "Ada" {
+        assert!(t.elapsed() < Duration::from_secs(10), "the name was not saved");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let (status, v) = post("api/confirm", serde_json::json!({"pending": 999})).await;
+    assert_eq!(status, 409, "{v}");
 
     let scenario = gam_scenarios::load_file(std::path::Path::new(&sc)).unwrap();
     let v = gam_scenarios::Variant::Id;
