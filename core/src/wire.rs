@@ -381,9 +381,9 @@ pub enum Surface {
     },
 }
 
-/// Lighting and backgrounds.
+/// Lighting and backgrounds; a field left out takes its default.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, default)]
 pub struct Appearance {
     /// Ambient light intensity, 0..1.
     pub ambient: f64,
@@ -584,5 +584,12 @@ mod tests {
         let bad = br#"{"v":1,"event":{"type":"cover_blocks","covers":[{"cup":"c","blok":"r"}]}}"#;
         let err = decode_json::<EventRequest>(bad).unwrap_err();
         assert!(err.to_string().contains("blok"), "{err}");
+    }
+
+    #[test]
+    fn a_partial_appearance_takes_the_other_defaults() {
+        let a: Appearance = serde_json::from_str(r#"{"ambient": 0.3}"#).unwrap();
+        assert_eq!(a, Appearance { ambient: 0.3, ..Appearance::default() });
+        assert!(serde_json::from_str::<Appearance>(r#"{"ambiant": 0.3}"#).is_err(), "a typo is refused");
     }
 }

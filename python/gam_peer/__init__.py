@@ -1,0 +1,53 @@
+"""gam-peer: a Python peer of the gam robot protocol (PROTOCOL.md, version 2).
+
+- :mod:`gam_peer.codec`: JSON control messages and the ``GAMB`` bulk framing;
+- :mod:`gam_peer.messages`: the world and planner messages as dataclasses;
+- :mod:`gam_peer.keys`: the key expressions of a namespace;
+- :mod:`gam_peer.session`: zenoh sessions with the protocol's defaults;
+- :mod:`gam_peer.world`: :class:`WorldClient` and the :class:`WorldServer` base class;
+- :mod:`gam_peer.planner`: :class:`PlannerServer` and :class:`PlannerClient`.
+"""
+
+from .codec import PROTOCOL_VERSION
+from .errors import ErrorCode, GamPeerError, NoReplyError, NotAliveError, ProtocolError, RemoteError
+from .keys import KeySpace
+from .messages import (
+    ActionTarget,
+    ContextFrame,
+    Frame,
+    RobotInfo,
+    RobotState,
+    SelectAnswer,
+    Selection,
+    SelectRequest,
+)
+from .planner import PlannerClient, PlannerServer
+from .session import open_session
+from .world import WorldClient, WorldServer
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "PROTOCOL_VERSION",
+    "ErrorCode",
+    "GamPeerError",
+    "NoReplyError",
+    "NotAliveError",
+    "ProtocolError",
+    "RemoteError",
+    "KeySpace",
+    "ActionTarget",
+    "ContextFrame",
+    "Frame",
+    "RobotInfo",
+    "RobotState",
+    "SelectAnswer",
+    "SelectRequest",
+    "Selection",
+    "PlannerClient",
+    "PlannerServer",
+    "open_session",
+    "WorldClient",
+    "WorldServer",
+    "__version__",
+]

@@ -1,0 +1,1 @@
+"""Peers the tests serve with `python -m gam_peer serve-world / serve-planner`."""
