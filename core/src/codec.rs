@@ -131,6 +131,10 @@ fn from_value<T: DeserializeOwned>(value: serde_json::Value) -> Result<T, CodecE
 /// Decodes a JSON control message: checks the version, then the schema, naming the
 /// offending field.
 pub fn decode_json<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, CodecError> {
+    // An empty payload is a request without its message: no version to read.
+    if bytes.is_empty() {
+        return Err(CodecError::MissingVersion);
+    }
     if bytes.starts_with(BULK_MAGIC) {
         let (value, _) = split_bulk(bytes)?;
         check_version(&value)?;
@@ -189,6 +193,9 @@ fn split_bulk(bytes: &[u8]) -> Result<(serde_json::Value, &[u8]), CodecError> {
 /// Decodes a framed message: the typed header (version checked) and its arrays, each
 /// checked against its declared dtype, shape and extent.
 pub fn decode_bulk<T: DeserializeOwned>(bytes: &[u8]) -> Result<(T, Vec<Blob>), CodecError> {
+    if bytes.is_empty() {
+        return Err(CodecError::MissingVersion);
+    }
     let (mut value, payload) = split_bulk(bytes)?;
     check_version(&value)?;
     let descs: Vec<BlobDesc> = match value.as_object_mut().and_then(|m| m.remove("blobs")) {

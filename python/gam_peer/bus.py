@@ -166,3 +166,15 @@ def payload_of(q: zenoh.Query) -> bytes:
     """The query's payload (empty when it has none)."""
     p = q.payload
     return p.to_bytes() if p is not None else b""
+
+
+def withdraw(token: Any, loop: Optional[RequestLoop]) -> None:
+    """Stops a server: undeclares its liveliness token first (so clients see it gone),
+    then stops its request loop. Either may be ``None`` (never started)."""
+    if token is not None:
+        try:
+            token.undeclare()
+        except Exception as e:  # noqa: BLE001 - a closing session may refuse; nothing to do
+            log.debug("undeclaring the token: %s", e)
+    if loop is not None:
+        loop.stop()

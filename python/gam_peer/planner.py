@@ -24,7 +24,7 @@ from typing import Any, Optional, Protocol, Union, runtime_checkable
 
 import zenoh
 
-from .bus import InternalError, RequestLoop, payload_of, query
+from .bus import InternalError, RequestLoop, payload_of, query, withdraw
 from .errors import ErrorCode, ProtocolError
 from .keys import DEFAULT_NAMESPACE, KeySpace, valid_chunk
 from .messages import (
@@ -127,15 +127,9 @@ class PlannerServer:
         return self
 
     def stop(self) -> None:
-        if self._token is not None:
-            try:
-                self._token.undeclare()
-            except Exception as e:
-                log.debug("undeclaring the token: %s", e)
-            self._token = None
-        if self._loop is not None:
-            self._loop.stop()
-            self._loop = None
+        withdraw(self._token, self._loop)
+        self._token = None
+        self._loop = None
 
     def __enter__(self) -> "PlannerServer":
         return self.start()

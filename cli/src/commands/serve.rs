@@ -79,7 +79,8 @@ pub fn world(args: WorldArgs) -> Result<()> {
 /// Which grounder, tracker and head the skill runs, and its noise.
 #[derive(Debug, Clone, clap::Args)]
 pub struct SkillComponents {
-    /// Grounder, `NAME` or `NAME=ARG` (--help lists them).
+    /// Grounder, `NAME` or `NAME=ARG` (--help lists them). With `gam eval --external` the
+    /// external skill grounds with its own: this then only names it in the records.
     #[arg(long, default_value = "vision", long_help = crate::help::grounders())]
     pub grounder: String,
     /// Point tracker; `zenoh=NAME` for a tracker service (--help lists them).
