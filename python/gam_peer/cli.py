@@ -4,7 +4,15 @@
 - ``gam-peer serve-world MODULE:CLASS``: serves a :class:`~gam_peer.world.WorldServer`
   subclass;
 - ``gam-peer serve-planner MODULE:CLASS [--name N]``: serves a planner
-  (:mod:`gam_peer.planner`).
+  (:mod:`gam_peer.planner`);
+- ``gam-peer serve-skill MODULE:CLASS [--name N]``: serves a skill (:mod:`gam_peer.skill`,
+  default name ``gam``);
+- ``gam-peer serve-tracker MODULE:CLASS --name N``: serves a tracker
+  (:mod:`gam_peer.tracker`): a :class:`~gam_peer.tracker.Tracker` as it is, a per-frame
+  :class:`~gam_peer.tracker.PointTracker` in a :class:`~gam_peer.tracker.TrackerService`
+  reading the world on the same session;
+- ``gam-peer serve-grounder MODULE:CLASS --key KEY``: serves a grounder on ``KEY``
+  (:mod:`gam_peer.grounder`).
 
 ``MODULE`` is an importable module (``my_robot.bridge``) or a ``.py`` file. ``CLASS`` is
 called with no argument when it takes none, else with one :class:`PeerEnv` (the session,
@@ -26,17 +34,20 @@ import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import FrameType
-from typing import Any, Callable, Optional, Sequence
+from typing import Any, Callable, Optional, Protocol, Sequence
 
 import zenoh
 
 from .errors import GamPeerError
-from .keys import DEFAULT_NAMESPACE, KeySpace
+from .grounder import GrounderServer
+from .keys import DEFAULT_CAMERA, DEFAULT_NAMESPACE, KeySpace
 from .planner import PlannerServer
 from .session import DEFAULT_PORT, loopback, open_session
+from .skill import DEFAULT_SKILL, SkillServer
+from .tracker import TrackerServer, TrackerService
 from .world import INFO_TIMEOUT_S, WorldClient, WorldServer
 
-__all__ = ["PeerEnv", "load_factory", "build", "main"]
+__all__ = ["PeerEnv", "load_factory", "build", "tracker_service", "main"]
 
 log = logging.getLogger("gam_peer.cli")
 
@@ -49,7 +60,8 @@ class PeerEnv:
     keys: KeySpace
     #: The ``--set KEY=VALUE`` options.
     options: dict[str, str] = field(default_factory=dict)
-    #: The served planner name (``serve-planner --name``), else None.
+    #: The served name (``--name`` of serve-planner, serve-skill, serve-tracker), else
+    #: None.
     name: Optional[str] = None
 
     def world(self, camera: str = "front") -> WorldClient:
@@ -100,6 +112,29 @@ def build(factory: Callable[..., Any], env: PeerEnv) -> Any:
         name = getattr(factory, "__name__", repr(factory))
         raise ValueError(f"{name} takes {len(required)} arguments; it must take none or one (a PeerEnv)")
     return factory(env) if positional else factory()
+
+
+_TRACKER_METHODS = ("info", "reinit", "track")
+_POINT_TRACKER_METHODS = ("reinit", "update", "points")
+
+
+def _has_methods(obj: Any, names: Sequence[str]) -> bool:
+    return all(callable(getattr(obj, n, None)) for n in names)
+
+
+def tracker_service(tracker: Any, env: PeerEnv, name: str, camera: str = DEFAULT_CAMERA) -> Any:
+    """What ``serve-tracker`` serves: ``tracker`` itself when it answers the protocol's
+    requests (``info``/``reinit``/``track``), else a per-frame tracker
+    (``reinit(frame, points)``/``update``/``points``) in a :class:`TrackerService` whose
+    reinits read the world's ``camera`` on the env's session."""
+    if _has_methods(tracker, _TRACKER_METHODS):
+        return tracker
+    if _has_methods(tracker, _POINT_TRACKER_METHODS):
+        return TrackerService(tracker, env.world(camera), name)
+    raise TypeError(
+        f"{type(tracker).__name__} has neither info/reinit/track (a tracker server) nor "
+        "reinit/update/points (a per-frame tracker)"
+    )
 
 
 def _options(pairs: Sequence[str]) -> dict[str, str]:
@@ -162,6 +197,37 @@ def _parser() -> argparse.ArgumentParser:
     planner.add_argument(
         "--set", action="append", default=[], metavar="KEY=VALUE", help="an option for the class (PeerEnv.options)"
     )
+
+    skill = sub.add_parser("serve-skill", help="serve a skill MODULE:CLASS on <ns>/skill/<name>")
+    skill.add_argument("target", metavar="MODULE:CLASS")
+    _bus_args(skill, loopback(DEFAULT_PORT))
+    skill.add_argument("--name", default=DEFAULT_SKILL, help=f"the skill's key name (default {DEFAULT_SKILL})")
+    skill.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="an option for the class (PeerEnv.options)"
+    )
+
+    tracker = sub.add_parser("serve-tracker", help="serve a tracker MODULE:CLASS on <ns>/tracker/<name>")
+    tracker.add_argument("target", metavar="MODULE:CLASS")
+    _bus_args(tracker, loopback(DEFAULT_PORT))
+    tracker.add_argument("--name", required=True, help="the tracker's key name")
+    tracker.add_argument(
+        "--camera",
+        default=DEFAULT_CAMERA,
+        help=f"the world camera a per-frame tracker's reinit reads (default {DEFAULT_CAMERA})",
+    )
+    tracker.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="an option for the class (PeerEnv.options)"
+    )
+
+    grounder = sub.add_parser("serve-grounder", help="serve a grounder MODULE:CLASS on KEY")
+    grounder.add_argument("target", metavar="MODULE:CLASS")
+    _bus_args(grounder, loopback(DEFAULT_PORT))
+    grounder.add_argument(
+        "--key", required=True, help="the key to serve (what --grounder remote=KEY asks, e.g. <ns>/grounder/py/detect)"
+    )
+    grounder.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="an option for the class (PeerEnv.options)"
+    )
     return parser
 
 
@@ -170,7 +236,8 @@ def _session(args: argparse.Namespace) -> zenoh.Session:
     return open_session(listen=listen, connect=args.connect, mode=args.mode, config_file=args.zenoh_config)
 
 
-def _wait_for_signal() -> None:
+def _on_stop_signals() -> threading.Event:
+    """An event set by SIGINT or SIGTERM (from now on)."""
     stop = threading.Event()
 
     def on_signal(signum: int, frame: Optional[FrameType]) -> None:
@@ -178,8 +245,19 @@ def _wait_for_signal() -> None:
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
+    return stop
+
+
+def _wait_for_signal(stop: Optional[threading.Event] = None) -> None:
+    stop = stop if stop is not None else _on_stop_signals()
     while not stop.wait(0.5):
         pass
+
+
+class _Server(Protocol):
+    def start(self) -> Any: ...
+
+    def stop(self) -> None: ...
 
 
 def _info(args: argparse.Namespace) -> int:
@@ -218,25 +296,49 @@ def _serve_world(args: argparse.Namespace) -> int:
         session.close()  # type: ignore[no-untyped-call]
 
 
-def _serve_planner(args: argparse.Namespace) -> int:
+def _serve_role(args: argparse.Namespace, serve: Callable[[Any, PeerEnv], _Server]) -> int:
+    """Builds ``args.target``, serves it with ``serve(obj, env)`` until SIGINT or SIGTERM,
+    then stops the server (its liveliness token withdrawn) and closes the object."""
     factory = load_factory(args.target)
     session = _session(args)
     try:
         keys = KeySpace(args.namespace)
-        env = PeerEnv(session=session, keys=keys, options=_options(args.set), name=args.name)
-        planner = build(factory, env)
-        server = PlannerServer(planner, session, keys, args.name)
+        env = PeerEnv(session=session, keys=keys, options=_options(args.set), name=getattr(args, "name", None))
+        obj = build(factory, env)
+        server = serve(obj, env)
+        # From here on a signal stops the server cleanly, also one that comes as soon as
+        # its token is seen.
+        stop = _on_stop_signals()
         server.start()
         try:
-            _wait_for_signal()
+            _wait_for_signal(stop)
         finally:
             server.stop()
-            close = getattr(planner, "close", None)
+            close = getattr(obj, "close", None)
             if callable(close):
                 close()
         return 0
     finally:
         session.close()  # type: ignore[no-untyped-call]
+
+
+def _serve_planner(args: argparse.Namespace) -> int:
+    return _serve_role(args, lambda planner, env: PlannerServer(planner, env.session, env.keys, args.name))
+
+
+def _serve_skill(args: argparse.Namespace) -> int:
+    return _serve_role(args, lambda skill, env: SkillServer(skill, env.session, env.keys, args.name))
+
+
+def _serve_tracker(args: argparse.Namespace) -> int:
+    def serve(tracker: Any, env: PeerEnv) -> TrackerServer:
+        return TrackerServer(tracker_service(tracker, env, args.name, args.camera), env.session, env.keys, args.name)
+
+    return _serve_role(args, serve)
+
+
+def _serve_grounder(args: argparse.Namespace) -> int:
+    return _serve_role(args, lambda grounder, env: GrounderServer(grounder, env.session, args.key))
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
@@ -246,7 +348,14 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
         stream=sys.stderr,
     )
-    commands = {"info": _info, "serve-world": _serve_world, "serve-planner": _serve_planner}
+    commands = {
+        "info": _info,
+        "serve-world": _serve_world,
+        "serve-planner": _serve_planner,
+        "serve-skill": _serve_skill,
+        "serve-tracker": _serve_tracker,
+        "serve-grounder": _serve_grounder,
+    }
     try:
         return commands[args.command](args)
     except (GamPeerError, ValueError, TypeError, ImportError, zenoh.ZError) as e:
