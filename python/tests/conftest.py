@@ -22,6 +22,11 @@ REPO = TESTS.parent.parent
 SCENARIOS = REPO / "scenarios" / "tasks"
 
 
+def restore_layout_eval(*args: str) -> list[str]:
+    """`gam eval` of restore_layout.toml with 1 ID and 1 OOD trial, then `args`."""
+    return ["eval", str(SCENARIOS / "restore_layout.toml"), "--trials-id", "1", "--trials-ood", "1", *args]
+
+
 def gam_bin() -> Path:
     """The `gam` binary the cross-language tests run."""
     return Path(os.environ.get("GAM_BIN", str(REPO / "target" / "debug" / "gam")))

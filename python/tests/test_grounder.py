@@ -27,7 +27,7 @@ from gam_peer.grounder import GrounderClient, GrounderPrompt, GrounderReply, Gro
 from gam_peer.session import open_session, wait_alive
 from gam_peer.world import WorldClient
 
-from conftest import SCENARIOS, Procs, endpoint, free_port, run_gam
+from conftest import Procs, endpoint, free_port, restore_layout_eval, run_gam
 from peers.truth_grounder import TruthGrounder
 
 NS = "test/py-grounder-unit"
@@ -45,20 +45,14 @@ def steps(out_dir: Path) -> list[list[tuple[str, bool, Any, int]]]:
 def test_gam_eval_with_the_python_grounder(tmp_path: Path) -> None:
     ns = "test/py-grounder-eval"
     key = f"{ns}/grounder/py/detect"
-    common = [
-        "eval",
-        str(SCENARIOS / "restore_layout.toml"),
-        "--trials-id",
-        "1",
-        "--trials-ood",
-        "1",
+    common = restore_layout_eval(
         "--planner",
         "oracle",
         "--tracker",
         "sim-truth",
         "--namespace",
         ns,
-    ]
+    )
     base = run_gam([*common, "--grounder", "sim-truth", "--out", str(tmp_path / "base")])
     assert base.returncode == 0, base.stderr[-3000:]
 

@@ -38,7 +38,7 @@ from gam_peer.tracker import (
 )
 from gam_peer.world import WorldClient
 
-from conftest import SCENARIOS, Procs, endpoint, free_port, run_gam
+from conftest import Procs, endpoint, free_port, restore_layout_eval, run_gam
 from peers.sim_tracker import SimTruthTracker
 
 log = logging.getLogger(__name__)
@@ -285,20 +285,14 @@ class Counting(TrackerService):
 
 def test_gam_eval_with_the_python_tracker(tmp_path: Path) -> None:
     ns = "test/py-tracker-eval"
-    common = [
-        "eval",
-        str(SCENARIOS / "restore_layout.toml"),
-        "--trials-id",
-        "1",
-        "--trials-ood",
-        "1",
+    common = restore_layout_eval(
         "--planner",
         "oracle",
         "--grounder",
         "sim-truth",
         "--namespace",
         ns,
-    ]
+    )
     base = run_gam([*common, "--tracker", "sim-truth", "--out", str(tmp_path / "base")])
     assert base.returncode == 0, base.stderr[-3000:]
 

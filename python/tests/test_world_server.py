@@ -28,7 +28,7 @@ from gam_peer.errors import NoReplyError, RemoteError
 from gam_peer.session import open_session, wait_alive
 from gam_peer.world import WorldClient
 
-from conftest import SCENARIOS, Procs, endpoint, free_port, run_gam
+from conftest import Procs, endpoint, free_port, restore_layout_eval, run_gam
 from peers.fake_robot import READY, FakeRobot
 
 
@@ -151,20 +151,14 @@ def steps_of(run_dir: Path) -> list[tuple[str, str, int, list[dict[str, object]]
 
 
 def eval_args(out: Path) -> list[str]:
-    return [
-        "eval",
-        str(SCENARIOS / "restore_layout.toml"),
-        "--trials-id",
-        "1",
-        "--trials-ood",
-        "1",
+    return restore_layout_eval(
         "--planner",
         "oracle",
         "--grounder",
         "sim-truth",
         "--out",
         str(out),
-    ]
+    )
 
 
 def test_a_python_proxy_world_serves_a_rust_eval_with_the_embedded_results(procs: Procs, tmp_path: Path) -> None:

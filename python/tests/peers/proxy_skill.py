@@ -5,8 +5,10 @@ of the upstream skill's answers. The upstream skill's tracker is forwarded too
 (``<ns>/tracker/**`` queries, raw), since the executor reinitialises the tracker in its
 own namespace before each goal.
 
-    python -m peers.proxy_skill --listen tcp/127.0.0.1:7448 --namespace test/b \
-        --upstream tcp/127.0.0.1:7447 --upstream-namespace test/a [--stall-goal restore_blue]
+    python -m peers.proxy_skill --listen tcp/127.0.0.1:PORT --namespace test/b \
+        --upstream tcp/127.0.0.1:UPSTREAM_PORT --upstream-namespace test/a [--stall-goal restore_blue]
+
+(the tests give it free ports the OS picked)
 
 ``--stall-goal TEXT``: a goal whose id holds TEXT stops being relayed after its first
 feedback (the process logs ``stalling goal <id>``), so that a test can kill the process

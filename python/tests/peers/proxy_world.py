@@ -3,7 +3,9 @@ in another namespace) through the Python WorldClient: what gam's clients see of 
 what the Python WorldServer makes of the upstream world's answers.
 
     python -m gam_peer serve-world peers.proxy_world:ProxyWorld \
-        --set upstream=tcp/127.0.0.1:7447 --set upstream_namespace=gam/upstream
+        --set upstream=tcp/127.0.0.1:UPSTREAM_PORT --set upstream_namespace=gam/upstream
+
+(the tests give it free ports the OS picked)
 """
 
 from __future__ import annotations
