@@ -96,6 +96,9 @@ enum Bench {
     Render(commands::bench::RenderArgs),
     /// Skill goal -> first feedback round trip over loopback (protocol only).
     SkillRtt(commands::bench::SkillRttArgs),
+    /// Planner select or world execute round trip from the Rust client over loopback,
+    /// against a Rust peer in-process or any peer at --connect (a Python one).
+    PeerRtt(commands::bench_rtt::PeerRttArgs),
     /// GAM observation building for a 640x480 frame and four objects.
     Observation(commands::bench::ObservationArgs),
     /// Time the vision planner's segmentation and selection on the paper scenarios.
@@ -148,6 +151,7 @@ fn main() -> Result<()> {
         Command::Serve { what: Serve::Planner(args) } => commands::serve::planner(args),
         Command::Bench { what: Bench::Render(args) } => commands::bench::render(args),
         Command::Bench { what: Bench::SkillRtt(args) } => commands::bench::skill_rtt(args),
+        Command::Bench { what: Bench::PeerRtt(args) } => commands::bench_rtt::peer_rtt(args),
         Command::Bench { what: Bench::Observation(args) } => commands::bench::observation(args),
         Command::Bench { what: Bench::Planner(args) } => commands::bench::planner(args),
         Command::Bench { what: Bench::Grounder(args) } => commands::bench::grounder(args),

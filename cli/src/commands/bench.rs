@@ -237,7 +237,7 @@ pub struct PlannerArgs {
 
 /// A rendered 640x480 frame of a paper scenario's trial after its start events, the start
 /// frame, and the task objects' descriptions.
-fn scenario_frames(
+pub(crate) fn scenario_frames(
     task: &str,
     variant: gam_scenarios::Variant,
 ) -> Result<(gam_scenarios::Trial, gam_core::wire::Frame, gam_core::wire::Frame, World)> {
@@ -262,7 +262,7 @@ const BENCH_TASKS: [&str; 4] = ["sort_into_bowls", "clear_the_table", "uncover_r
 
 /// The selection request of a trial's first step on `now`, with `start` as the context
 /// frame the memory queries read.
-fn first_step_request<'a>(
+pub(crate) fn first_step_request<'a>(
     trial: &'a gam_scenarios::Trial,
     start: &'a gam_core::wire::Frame,
     now: &'a gam_core::wire::Frame,

@@ -23,12 +23,8 @@ pub struct EvalArgs {
     pub scenarios: Vec<PathBuf>,
     #[command(flatten)]
     pub run: RunOptions,
-    /// ID trials per task (the scenario's count when absent).
-    #[arg(long)]
-    pub trials_id: Option<u32>,
-    /// OOD trials per task (the scenario's count when absent).
-    #[arg(long)]
-    pub trials_ood: Option<u32>,
+    #[command(flatten)]
+    pub counts: TrialCounts,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Run directory: episodes.jsonl, report.{json,md,csv}, episodes/<id>/.
@@ -70,6 +66,17 @@ pub struct EvalArgs {
     /// and write the pooled report to OUT and the per-seed side by side to OUT/seeds.md.
     #[arg(long, value_name = "S,S,...", value_delimiter = ',', conflicts_with_all = ["seed", "ablation", "resume", "shard"])]
     pub seeds: Vec<u64>,
+}
+
+/// How many trials per task `gam eval` and `gam scenario trials` take.
+#[derive(Debug, Clone, Copy, Default, clap::Args)]
+pub struct TrialCounts {
+    /// ID trials per task (the scenario's count when absent).
+    #[arg(long)]
+    pub trials_id: Option<u32>,
+    /// OOD trials per task (the scenario's count when absent).
+    #[arg(long)]
+    pub trials_ood: Option<u32>,
 }
 
 /// The planner x grounder pairs of `gam eval --ablation`, in report order.
@@ -310,8 +317,8 @@ fn manifest(
             .iter()
             .map(|s| ScenarioRef { name: s.name().to_owned(), source: s.source.clone(), sha256: s.sha256.clone() })
             .collect(),
-        trials_id: args.trials_id,
-        trials_ood: args.trials_ood,
+        trials_id: args.counts.trials_id,
+        trials_ood: args.counts.trials_ood,
         seed: args.seed,
         planner: redact_spec(&run.planner),
         grounder: redact_spec(&k.grounder),
@@ -346,7 +353,7 @@ pub(crate) fn eval_with(
     standin: Option<&Standin>,
 ) -> Result<(report::Report, usize, f64)> {
     let shard = args.shard.as_deref().map(Shard::parse).transpose()?;
-    let whole = suite::plan(scenarios, args.trials_id, args.trials_ood);
+    let whole = suite::plan(scenarios, args.counts.trials_id, args.counts.trials_ood);
     let plan: Vec<_> =
         whole.iter().enumerate().filter(|(i, _)| shard.is_none_or(|s| s.contains(*i))).map(|(_, p)| *p).collect();
     let m = manifest(scenarios, args, run, whole.len(), shard);
@@ -519,6 +526,52 @@ pub enum ScenarioCmd {
     Schema,
     /// Validate scenario files.
     Check { files: Vec<PathBuf> },
+    /// Print the trials `gam eval` would run, one JSON object per line: the scene to
+    /// reset, the events, the steps with their success predicates.
+    Trials(TrialsArgs),
+}
+
+#[derive(Debug, clap::Args)]
+pub struct TrialsArgs {
+    /// Scenario files or directories; the four paper scenarios when none.
+    pub scenarios: Vec<PathBuf>,
+    /// Only these tasks (repeatable; by scenario name).
+    #[arg(long = "task", value_name = "NAME")]
+    pub tasks: Vec<String>,
+    /// Only this split (`id` or `ood`); both when absent.
+    #[arg(long, value_parser = parse_variant)]
+    pub split: Option<Variant>,
+    #[command(flatten)]
+    pub counts: TrialCounts,
+    /// The run seed, as for `gam eval --seed`: the same seed gives the same trials.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+/// The trials of `args` with their episode ids, in `gam eval`'s order (its plan): task by
+/// task, ID before OOD.
+pub fn trials(args: &TrialsArgs) -> Result<Vec<(String, gam_scenarios::Trial)>> {
+    let all = load_scenarios(&args.scenarios)?;
+    for t in &args.tasks {
+        if !all.iter().any(|s| s.name() == t) {
+            let names: Vec<&str> = all.iter().map(Scenario::name).collect();
+            anyhow::bail!("--task {t}: no such scenario (have: {})", names.join(", "));
+        }
+    }
+    let chosen: Vec<Scenario> =
+        all.into_iter().filter(|s| args.tasks.is_empty() || args.tasks.iter().any(|t| t == s.name())).collect();
+    let mut out = Vec::new();
+    for p in suite::plan(&chosen, args.counts.trials_id, args.counts.trials_ood) {
+        if args.split.is_some_and(|v| v != p.variant) {
+            continue;
+        }
+        let s = &chosen[p.scenario];
+        let trial = s
+            .trial(p.variant, p.trial, s.trial_seed(args.seed, p.variant, p.trial))
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
+        out.push((suite::planned_id(&chosen, &p), trial));
+    }
+    Ok(out)
 }
 
 #[allow(clippy::print_stdout)]
@@ -535,6 +588,62 @@ pub fn scenario(cmd: ScenarioCmd) -> Result<()> {
                 );
             }
         }
+        ScenarioCmd::Trials(args) => {
+            for (episode, trial) in trials(&args)? {
+                let mut v = serde_json::to_value(&trial)?;
+                if let Some(o) = v.as_object_mut() {
+                    o.insert("episode".into(), episode.into());
+                }
+                println!("{}", serde_json::to_string(&v)?);
+            }
+        }
     }
     Ok(())
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used)]
+mod tests {
+    use super::*;
+
+    fn args(tasks: &[&str], split: Option<Variant>) -> TrialsArgs {
+        TrialsArgs {
+            scenarios: Vec::new(),
+            tasks: tasks.iter().map(|t| t.to_string()).collect(),
+            split,
+            counts: TrialCounts { trials_id: Some(2), trials_ood: Some(1) },
+            seed: 3,
+        }
+    }
+
+    #[test]
+    fn trials_are_the_ones_eval_runs_in_its_order() {
+        let all = trials(&args(&["uncover_rgb", "restore_layout"], None)).unwrap();
+        let got: Vec<(String, Variant, u32)> = all.iter().map(|(_, t)| (t.task.clone(), t.variant, t.trial)).collect();
+        // The scenarios' own order (built-in order), ID before OOD.
+        let names: Vec<String> = gam_scenarios::builtin()
+            .unwrap()
+            .iter()
+            .map(|s| s.name().to_owned())
+            .filter(|n| n == "uncover_rgb" || n == "restore_layout")
+            .collect();
+        let mut want = Vec::new();
+        for n in &names {
+            want.extend([(n.clone(), Variant::Id, 0), (n.clone(), Variant::Id, 1), (n.clone(), Variant::Ood, 0)]);
+        }
+        assert_eq!(got, want);
+        let s = gam_scenarios::builtin().unwrap().into_iter().find(|s| s.name() == "restore_layout").unwrap();
+        let (id, t) = all.iter().find(|(_, t)| t.task == "restore_layout" && t.variant == Variant::Ood).unwrap();
+        assert_eq!(id, "restore_layout_ood_000");
+        assert_eq!(t.seed, s.trial_seed(3, Variant::Ood, 0));
+        assert_eq!(*t, s.trial(Variant::Ood, 0, t.seed).unwrap());
+        let ood = trials(&args(&["restore_layout"], Some(Variant::Ood))).unwrap();
+        assert_eq!(ood.len(), 1);
+    }
+
+    #[test]
+    fn an_unknown_task_is_named_with_the_known_ones() {
+        let e = trials(&args(&["restore_layuot"], None)).unwrap_err().to_string();
+        assert!(e.contains("--task restore_layuot") && e.contains("restore_layout"), "{e}");
+    }
 }

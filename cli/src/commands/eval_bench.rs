@@ -31,8 +31,7 @@ pub fn bench_record(args: BenchRecordArgs) -> Result<()> {
     let mut walls = Vec::new();
     for (label, record) in [("plain", false), ("recorded", true)] {
         let eval_args = EvalArgs {
-            trials_id: args.trials_id,
-            trials_ood: args.trials_ood,
+            counts: super::eval::TrialCounts { trials_id: args.trials_id, trials_ood: args.trials_ood },
             out: args.out.join(label),
             record,
             ..defaults.clone()
@@ -131,8 +130,7 @@ pub fn bench_eval_scaling(args: BenchEvalScalingArgs) -> Result<()> {
             let out = args.out.join(format!("{label}-w{n}"));
             let eval_args = EvalArgs {
                 run: run.clone(),
-                trials_id: Some(args.trials_id),
-                trials_ood: Some(args.trials_ood),
+                counts: super::eval::TrialCounts { trials_id: Some(args.trials_id), trials_ood: Some(args.trials_ood) },
                 out: out.clone(),
                 workers: n,
                 ..defaults.clone()
