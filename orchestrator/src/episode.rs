@@ -21,8 +21,10 @@ pub fn episode_id(task: &str, variant: Variant, trial: u32) -> String {
 pub enum StepCause {
     /// The planner answered that there is no such target.
     PlannerNone,
-    /// The planner failed (error, no usable point).
+    /// The planner failed (an error, no answer).
     PlannerFailed,
+    /// The planner answered, with no usable point after asking again.
+    PlannerUnusable,
     /// The planner selected something else than the target.
     PlannerWrong,
     /// The tracker lost the target.
@@ -46,9 +48,10 @@ pub enum StepCause {
 
 impl StepCause {
     /// Every cause, in the report's order (the operator page offers them).
-    pub const ALL: [StepCause; 14] = [
+    pub const ALL: [StepCause; 15] = [
         StepCause::PlannerNone,
         StepCause::PlannerFailed,
+        StepCause::PlannerUnusable,
         StepCause::PlannerWrong,
         StepCause::TrackerLost,
         StepCause::TargetNotGrounded,
@@ -67,6 +70,7 @@ impl StepCause {
         match self {
             StepCause::PlannerNone => "planner-none",
             StepCause::PlannerFailed => "planner-failed",
+            StepCause::PlannerUnusable => "planner-unusable",
             StepCause::PlannerWrong => "planner-wrong",
             StepCause::TrackerLost => "tracker-lost",
             StepCause::TargetNotGrounded => "target-not-grounded",

@@ -435,7 +435,10 @@ async fn run_step(
             Ok(a) => a,
             Err(e) => {
                 stream.note(format!("planner failed on {id}: {e}"));
-                last_cause = Some(StepCause::PlannerFailed);
+                last_cause = Some(match e {
+                    gam_planners::PlannerError::Unusable { .. } => StepCause::PlannerUnusable,
+                    _ => StepCause::PlannerFailed,
+                });
                 continue;
             }
         };

@@ -62,6 +62,10 @@ pub struct SelectRequest<'a> {
 pub enum PlannerError {
     #[error("planner `{planner}`: {message}")]
     Failed { planner: String, message: String },
+    /// The planner answered, but with no usable target after asking again (the step's
+    /// cause `planner-unusable`).
+    #[error("planner `{planner}`: no usable answer: {message}")]
+    Unusable { planner: String, message: String },
     /// A `--planner` spec the registry cannot build (unknown name, missing argument).
     #[error(transparent)]
     Spec(#[from] PluginError),

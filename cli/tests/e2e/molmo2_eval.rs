@@ -69,7 +69,16 @@ async fn eval_with_molmo2_over_http_records_the_transcripts() {
     bus::wait_alive(&session, &keys.alive("world"), Duration::from_secs(90)).await.unwrap();
     let world = WorldClient::new(session.clone(), keys.clone(), "front");
     let rt = tokio::runtime::Handle::current();
-    let server = ChatServer::start(move |r| answer(&world, &rt, r)).unwrap();
+    // The first ask for the red block gets a garbled answer: the planner asks again.
+    let garbled = std::sync::atomic::AtomicBool::new(false);
+    let server = ChatServer::start(move |r| {
+        let red = target(r.prompt()).is_some_and(|(id, _)| id == "red_block");
+        if red && !garbled.swap(true, std::sync::atomic::Ordering::SeqCst) {
+            return Reply::Answer(r#"<points coords="2 1 4">red block</points>"#.into());
+        }
+        answer(&world, &rt, r)
+    })
+    .unwrap();
 
     let dir = std::env::temp_dir().join(format!("gam-test-molmo2-e2e-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
@@ -125,7 +134,23 @@ async fn eval_with_molmo2_over_http_records_the_transcripts() {
     let exchanges: Vec<&serde_json::Value> =
         entries.iter().map(|e| &e["entry"]).filter(|e| e["type"] == "planner_exchange").collect();
     assert_eq!(exchanges.len(), seen.len(), "one recorded exchange per HTTP request");
-    let first = exchanges.iter().find(|e| e["exchange"]["query"] == "the red block").expect("the red block asked");
+    let red: Vec<&&serde_json::Value> =
+        exchanges.iter().filter(|e| e["exchange"]["query"] == "the red block").collect();
+    assert!(red.len() >= 2, "the garbled answer and the ask again: {red:?}");
+    assert_eq!(
+        (red[0]["exchange"]["attempt"].as_u64(), red[0]["exchange"]["outcome"].as_str()),
+        (Some(1), Some("no_usable_point"))
+    );
+    assert_eq!(
+        (red[1]["exchange"]["attempt"].as_u64(), red[1]["exchange"]["outcome"].as_str()),
+        (Some(2), Some("points"))
+    );
+    assert!(red[1]["exchange"]["follow_up"].as_str().unwrap().contains(r#"coords="2 1 4""#));
+    let lines = std::fs::read_to_string(out.join("episodes.jsonl")).unwrap();
+    let line: serde_json::Value = serde_json::from_str(lines.lines().next().unwrap()).unwrap();
+    let step = line["steps"].as_array().unwrap().iter().find(|s| s["id"] == "red_block").unwrap();
+    assert_eq!(step["completed"], true, "the step completes on the second ask: {step}");
+    let first = red[1];
     assert_eq!(first["step"], "red_block");
     assert!(first["latency_ms"].as_f64().unwrap() > 0.0);
     let x = &first["exchange"];

@@ -3,7 +3,9 @@
 //! decode, captions, the prompt template, temperature, bearer token), realistic Molmo2
 //! answers are read into points, and the faults behave: malformed answers and "There
 //! are none.", 500 then success (retried), 429 (retried), 400 (not retried), an answer
-//! slower than the timeout, and a refused connection.
+//! slower than the timeout, and a refused connection; unusable answers asked again with a
+//! follow-up (garbage once, garbage always, an answer cut at max_tokens, a point off the
+//! table).
 
 use std::path::PathBuf;
 use std::time::Duration;
@@ -199,6 +201,7 @@ async fn answers_without_a_usable_point_are_failures_with_the_text_kept() {
     let mut p = planner(&server, &dir, |c| {
         c.auth.api_key_file = None;
         c.auth.api_key_env = "GAM_TEST_MOLMO2_KEY_ENV".into();
+        c.retries_unusable = 0;
     });
     for what in ["garbled", "prose", "outside"] {
         let (r, t) = select_one(&mut p, &query("object", what, QueryForm::Object)).await;
@@ -207,7 +210,8 @@ async fn answers_without_a_usable_point_are_failures_with_the_text_kept() {
         assert_eq!(t.len(), 1);
         assert_eq!(t[0]["outcome"], "no_usable_point", "{what}");
         assert!(t[0]["answer"].as_str().is_some_and(|a| !a.is_empty()), "the raw text is kept");
-        assert_eq!(t[0]["attempts"].as_array().unwrap().len(), 1, "a bad answer is not retried");
+        assert_eq!(t[0]["attempts"].as_array().unwrap().len(), 1, "a bad answer is not an HTTP retry");
+        assert!(e.contains("no usable answer"), "{e}");
     }
     let (r, _) = select_one(&mut p, &query("object", "molmo1", QueryForm::Object)).await;
     assert_eq!(r.unwrap().selections[0].points, vec![PixelPoint::new(39.5, 14.5)], "Molmo 1 form on 0-100");
@@ -289,5 +293,89 @@ async fn a_refused_connection_is_retried_then_named() {
     assert!(e.contains(&format!("127.0.0.1:{port}")) && e.contains("cannot connect"), "{e}");
     assert_eq!(t[0]["attempts"].as_array().unwrap().len(), 2);
     assert_eq!(t[0]["bearer_token"], false, "no key configured, none sent");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A frame from a camera 1 m above the table looking straight down: depth 1 m is the
+/// table; columns 0-19 are the floor beyond it (depth 1.3 m, 0.3 m below the table).
+fn frame_over_the_table() -> Frame {
+    let mut f = frame(20, 60);
+    let down = gam_core::nalgebra::Isometry3::from_parts(
+        gam_core::nalgebra::Translation3::new(0.5, 0.0, 1.0),
+        gam_core::nalgebra::UnitQuaternion::from_euler_angles(std::f64::consts::PI, 0.0, 0.0),
+    );
+    f.header.T_base_camera = Pose::from_isometry(&down);
+    let (w, h) = (f.depth.width_px, f.depth.height_px);
+    let mut depth = DepthImage::filled(w, h, 1.0);
+    for c in 0..20 {
+        for r in 0..h {
+            let i = (r * w + c) as usize;
+            depth.data[i] = 1.3;
+        }
+    }
+    f.depth = depth;
+    f
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn unusable_answers_are_asked_again_with_what_was_wrong() {
+    let dir = temp_dir("ask-again");
+    // The block's centre (35, 15) of 80x60 on the 0-1000 scale.
+    const BLOCK: &str = r#"<points coords="1 1 443 258">red block</points>"#;
+    let server = ChatServer::start(|r: &SeenRequest| match (r.prompt(), r.follow_up()) {
+        (p, None) if p.contains("once") => Reply::Answer(r#"<points coords="1 1 43">red</points>"#.into()),
+        (p, None) if p.contains("floor") => Reply::Answer(r#"<points coords="1 1 100 500">red</points>"#.into()),
+        (p, _) if p.contains("always") => Reply::Answer("I think it is the red one.".into()),
+        (p, _) if p.contains("cut") => Reply::Cut(r#"<points coords="1 1 4"#.into()),
+        _ => Reply::Answer(BLOCK.into()),
+    })
+    .unwrap();
+    let mut p = planner(&server, &dir, |_| {});
+    assert_eq!(p.config().retries_unusable, 2, "the default");
+
+    // Garbage once: the second ask gives the point, and the transcript has both.
+    let (r, t) = select_one(&mut p, &query("object", "the red block (once)", QueryForm::Object)).await;
+    assert_eq!(r.unwrap().selections[0].points, vec![PixelPoint::new(34.94, 14.98)]);
+    assert_eq!(t.len(), 2, "{t:?}");
+    assert_eq!((t[0]["attempt"].as_u64(), t[0]["outcome"].as_str()), (Some(1), Some("no_usable_point")));
+    assert_eq!((t[1]["attempt"].as_u64(), t[1]["outcome"].as_str()), (Some(2), Some("points")));
+    let seen = server.requests();
+    let again = seen.last().unwrap();
+    let follow_up = again.follow_up().unwrap();
+    assert!(follow_up.contains(r#"<points coords="1 1 43">red</points>"#), "it quotes the answer: {follow_up}");
+    assert!(follow_up.contains("Malformed") && follow_up.contains("image 1"), "{follow_up}");
+    assert_eq!(again.prompt(), seen[seen.len() - 2].prompt(), "the same prompt, one more text part");
+    assert_eq!(t[1]["follow_up"].as_str(), Some(follow_up));
+
+    // Garbage always: three asks, then the planner-unusable error.
+    let before = server.requests().len();
+    let (r, t) = select_one(&mut p, &query("object", "the red block (always)", QueryForm::Object)).await;
+    let e = r.unwrap_err();
+    assert!(e.contains("no usable answer") && e.contains("after 3 asks"), "{e}");
+    assert_eq!((t.len(), server.requests().len() - before), (3, 3));
+
+    // Cut at max_tokens: the error says so and names the key.
+    let (r, t) = select_one(&mut p, &query("object", "the red block (cut)", QueryForm::Object)).await;
+    let e = r.unwrap_err();
+    assert!(e.contains("cut at max_tokens = 256") && e.contains("raise `max_tokens`"), "{e}");
+    assert_eq!(t[0]["finish_reason"], "length");
+
+    // A point on the floor beyond the table is asked again.
+    let current = frame_over_the_table();
+    let queries = vec![query("object", "the red block (floor)", QueryForm::Object)];
+    let request = SelectRequest {
+        step: "s",
+        instruction: "sort",
+        queries: &queries,
+        frame: &current,
+        context: vec![],
+        objects: &[],
+    };
+    let a = p.select(&request).await.unwrap();
+    assert_eq!(a.selections[0].points, vec![PixelPoint::new(34.94, 14.98)]);
+    let t = p.take_transcript();
+    assert_eq!(t.len(), 2);
+    let why = t[0]["error"].as_str().unwrap();
+    assert!(why.contains("off the table") && why.contains("0.30 m below"), "{why}");
     let _ = std::fs::remove_dir_all(&dir);
 }

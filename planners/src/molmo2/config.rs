@@ -6,6 +6,7 @@
 //! url = "http://gpu-server:8000"      # `/v1/chat/completions` is appended when missing
 //! model = "allenai/Molmo2-8B"
 //! max_tokens = 256
+//! retries_unusable = 2                # ask again when an answer has no usable point
 //!
 //! [image]
 //! encoding = "png"                    # or "jpeg"
@@ -264,6 +265,10 @@ pub struct Molmo2Config {
     pub max_tokens: u32,
     /// Sent as given; 0 makes the answers reproducible.
     pub temperature: f64,
+    /// How many times a query is asked again, with a follow-up saying what was wrong, when
+    /// the answer has no usable point (none on the current image, unreadable, cut at
+    /// `max_tokens`, or off the table by the frame's depth).
+    pub retries_unusable: u32,
     pub image: ImageConfig,
     pub http: HttpConfig,
     pub auth: AuthConfig,
@@ -277,6 +282,7 @@ impl Default for Molmo2Config {
             model: DEFAULT_MODEL.into(),
             max_tokens: 256,
             temperature: 0.0,
+            retries_unusable: 2,
             image: ImageConfig::default(),
             http: HttpConfig::default(),
             auth: AuthConfig::default(),
@@ -343,6 +349,9 @@ impl Molmo2Config {
         }
         if !(h.backoff_initial_s.is_finite() && h.backoff_initial_s >= 0.0) {
             return Err(bad("http.backoff_initial_s", format!("expected seconds >= 0, got {}", h.backoff_initial_s)));
+        }
+        if self.retries_unusable > 10 {
+            return Err(bad("retries_unusable", format!("at most 10, got {}", self.retries_unusable)));
         }
         if h.retries > 20 {
             return Err(bad("http.retries", format!("at most 20, got {}", h.retries)));

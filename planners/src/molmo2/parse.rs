@@ -17,9 +17,12 @@
 //!   decimal point (video pointing). The answer may wrap the tag in a sentence ("Counting
 //!   the <points ...>mugs</points> shows a total of 2.", "There are 2 <points ...>.").
 //! - Molmo 1: `<point x="61.5" y="40.6" alt="...">label</point>` and
-//!   `<points x1=".." y1=".." x2=".." y2=".." alt="...">label</points>` on a 0-100 scale.
-//!   These carry no image index: they are read on the prompt's image when it has exactly
-//!   one, and dropped as [`DropReason::NoImageIndex`] otherwise.
+//!   `<points x1=".." y1=".." x2=".." y2=".." alt="...">label</points>` on a 0-100 scale,
+//!   self-closing (`<point x=".." y=".."/>`) or not. These carry no image index: they are
+//!   read on the prompt's image when it has exactly one; in a prompt of several images they
+//!   are read on the current image when exactly one image is current (the prompt asked
+//!   about it), marked [`AnswerPoint::image_assumed`], and dropped as
+//!   [`DropReason::NoImageIndex`] otherwise.
 //! - "There are none." anywhere in the answer (any case) sets [`ParsedAnswer::none`]; the
 //!   parser still reads any points the answer also holds, the caller decides.
 //!
@@ -31,8 +34,17 @@
 //! prompt has exactly one image, the group has a multiple of 3 numbers (a prefixed group
 //! has 3k + 1), the ids run 1, 2, 3, ... in order and every coordinate is zero-padded to 3
 //! or 4 digits (the official points regex): `coords="1 900 400"` is then object 1 at
-//! (900, 400), while `coords="1 1 900"` is image 1 with an incomplete triple. Any other group of the wrong length keeps its prefix, and its last,
-//! incomplete triple is dropped as [`DropReason::Malformed`].
+//! (900, 400), while `coords="1 1 900"` is image 1 with an incomplete triple.
+//!
+//! # Image then x y, without object ids
+//!
+//! Some answers to prompts of several images write each group as the image index then
+//! `X Y` pairs with no object id (`coords="2 313 576"`). A group that is not read as
+//! prefix-less triples is read so when its length is 1 + 2k but not 1 + 3j (3, 5, 9, 11,
+//! ... numbers: 7 numbers are one prefix and two triples) and every coordinate is
+//! zero-padded to 3 or 4 digits; the points get the ids 1, 2, ... in order. Any other group
+//! of the wrong length keeps its prefix, and its last, incomplete triple is dropped as
+//! [`DropReason::Malformed`].
 //!
 //! # Coordinates
 //!
@@ -176,6 +188,10 @@ pub struct AnswerPoint {
     /// The tag's text (`<points ...>label</points>`), trimmed; empty when it has none.
     pub label: String,
     pub alt: Option<String>,
+    /// The answer named no image (Molmo 1 in a prompt of several images): the point was
+    /// read on the current image.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub image_assumed: bool,
 }
 
 /// Why a point of the answer is not a target.
@@ -424,7 +440,7 @@ fn read_tag(
 ) {
     let attr = |key: &str| attrs.iter().find(|(k, _)| k == key).map(|(_, v)| v.as_str());
     let alt = attr("alt");
-    let ctx = TagContext { label, alt, images };
+    let ctx = TagContext { label, alt, images, image_assumed: false };
     if name != "point" {
         if let Some(coords) = attr("coords") {
             let tag = if name == "tracks" { Molmo2Tag::Tracks } else { Molmo2Tag::Points };
@@ -462,7 +478,11 @@ fn read_tag(
         return;
     }
     out.format.get_or_insert(if name == "point" { AnswerFormat::Molmo1Point } else { AnswerFormat::Molmo1Points });
-    let image = sole_image(images);
+    let (image, assumed) = match assumed_image(images) {
+        Ok((k, assumed)) => (Ok(k), assumed),
+        Err(e) => (Err(e), false),
+    };
+    let ctx = TagContext { image_assumed: assumed, ..ctx };
     for (id, (x, y)) in pairs {
         let coords = x.zip(y).and_then(|(x, y)| parse_decimal(x).zip(parse_decimal(y)));
         let raw_pair = format!("x{id}={:?} y{id}={:?}", x.unwrap_or_default(), y.unwrap_or_default());
@@ -480,6 +500,8 @@ struct TagContext<'a> {
     label: &'a str,
     alt: Option<&'a str>,
     images: &'a [ImageInfo],
+    /// The tag named no image; its points are read on the current one.
+    image_assumed: bool,
 }
 
 /// Where a point is: (image, timestamp, x, y on the scale), or why it is not anywhere.
@@ -516,6 +538,7 @@ impl TagContext<'_> {
                                 stamp_s,
                                 label: self.label.to_owned(),
                                 alt: self.alt.map(str::to_owned),
+                                image_assumed: self.image_assumed,
                             });
                             return;
                         }
@@ -546,6 +569,11 @@ fn read_group(tag: Molmo2Tag, group: &str, ctx: &TagContext<'_>, out: &mut Parse
     } else {
         let Some((prefix, rest)) = tokens.split_first() else { return };
         let (image, stamp_s) = resolve_prefix(tag, prefix, ctx.images);
+        // 2k numbers after the prefix, not 3j: pairs without ids (see the module docs).
+        if rest.len() % 2 == 0 && rest.len() % 3 != 0 && rest.iter().all(|t| padded(t)) {
+            read_pairs(image, stamp_s, rest, ctx, out);
+            return;
+        }
         (image, stamp_s, rest)
     };
     if triples.is_empty() {
@@ -580,6 +608,28 @@ fn read_group(tag: Molmo2Tag, group: &str, ctx: &TagContext<'_>, out: &mut Parse
     }
 }
 
+/// Reads `X Y` pairs without object ids (ids 1, 2, ... in order) of one image.
+fn read_pairs(
+    image: Result<usize, DropReason>,
+    stamp_s: Option<f64>,
+    pairs: &[&str],
+    ctx: &TagContext<'_>,
+    out: &mut ParsedAnswer,
+) {
+    for (i, pair) in pairs.chunks(2).enumerate() {
+        let raw = pair.join(" ");
+        let place = match pair {
+            [x, y] => match digits(x).zip(digits(y)) {
+                None => Err(DropReason::Malformed),
+                Some((vx, vy)) => image.map(|k| (k, stamp_s, vx, vy)),
+            },
+            _ => Err(DropReason::Malformed),
+        };
+        let id = u32::try_from(i + 1).unwrap_or(u32::MAX);
+        ctx.place(place, 1000.0, id, &raw, out);
+    }
+}
+
 /// The image a group prefix names, and its timestamp when it is one.
 fn resolve_prefix(tag: Molmo2Tag, prefix: &str, images: &[ImageInfo]) -> (Result<usize, DropReason>, Option<f64>) {
     if tag == Molmo2Tag::Tracks || prefix.contains('.') {
@@ -602,12 +652,16 @@ fn resolve_prefix(tag: Molmo2Tag, prefix: &str, images: &[ImageInfo]) -> (Result
     (image.ok_or(DropReason::NoSuchImage), None)
 }
 
-/// The image of a point that names none: the only one of the prompt.
-fn sole_image(images: &[ImageInfo]) -> Result<usize, DropReason> {
+/// The image of a point that names none: the only one of the prompt (`false`), else the
+/// only current one (`true`: assumed).
+fn assumed_image(images: &[ImageInfo]) -> Result<(usize, bool), DropReason> {
     if images.len() == 1 {
-        Ok(1)
-    } else {
-        Err(DropReason::NoImageIndex)
+        return Ok((1, false));
+    }
+    let mut current = images.iter().enumerate().filter(|(_, i)| i.current);
+    match (current.next(), current.next()) {
+        (Some((k, _)), None) => Ok((k + 1, true)),
+        _ => Err(DropReason::NoImageIndex),
     }
 }
 

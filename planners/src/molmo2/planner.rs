@@ -7,10 +7,18 @@
 //! was taken, then the query form's prompt template; temperature 0 by default. The answer
 //! is read by [`parse_answer`]: points on the current image are the targets (the first
 //! object's, when it points at several), points on a context image are recorded and not
-//! used, "There are none." is a `none` selection, and an answer with no usable point is a
-//! planner failure with the raw text kept. Every request (images as a description, never
-//! their bytes) and answer, with the latency of every attempt, is an [`Exchange`] that the
-//! executor writes to the episode record ([`crate::Planner::take_transcript`]).
+//! used, "There are none." is a `none` selection.
+//!
+//! An answer with no usable point (none on the current image, nothing readable, cut at
+//! `max_tokens`, or a first point whose depth puts it below the table: off the table) is
+//! asked again up to `retries_unusable` times: the same request with one more text part
+//! after the prompt, a follow-up that quotes the answer and says what was wrong. After the
+//! last attempt the selection fails as [`PlannerError::Unusable`] (the step's cause
+//! `planner-unusable`) with the raw text kept. Every request (images as a description,
+//! never their bytes) and answer, with the latency of every HTTP attempt, is an
+//! [`Exchange`] that the executor writes to the episode record
+//! ([`crate::Planner::take_transcript`]); each ask again is an exchange of its own, its
+//! `attempt` counting from 1.
 
 use std::io::Cursor;
 use std::time::Instant;
@@ -97,6 +105,38 @@ pub struct Exchange {
     pub unused: Vec<PixelPoint>,
     pub outcome: ExchangeOutcome,
     pub error: Option<String>,
+    /// Which ask of this query it is, from 1 (asks again after unusable answers).
+    #[serde(default = "first_attempt")]
+    pub attempt: u32,
+    /// The follow-up text part sent after the prompt (attempts after the first).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub follow_up: Option<String>,
+}
+
+fn first_attempt() -> u32 {
+    1
+}
+
+/// Why the first used point of an answer cannot be the target, from the frame's depth:
+/// its back-projection lies more than 3 cm below the table plane (z = 0 in the base
+/// frame), on the floor beyond the table. Unknown depth tells nothing.
+fn off_the_table(frame: &gam_core::wire::Frame, p: PixelPoint) -> Option<String> {
+    let (col, row) = p.pixel(frame.depth.width_px, frame.depth.height_px)?;
+    let depth_m = f64::from(frame.depth.get(col, row));
+    if !depth_m.is_finite() || depth_m <= 0.0 {
+        return None;
+    }
+    let z_m = frame.camera().backproject_base(p, depth_m).z;
+    (z_m < -0.03).then(|| format!("the point ({:.0}, {:.0}) is off the table ({:.2} m below it)", p.x_px, p.y_px, -z_m))
+}
+
+/// The follow-up of an ask again: the answer quoted, what was wrong, what to answer.
+fn follow_up_text(exchange: &Exchange, current: usize) -> String {
+    let answer = super::ellipsize(exchange.answer.as_deref().unwrap_or_default().trim(), 200);
+    let why = exchange.error.as_deref().unwrap_or("it has no usable point");
+    format!(
+        "Your previous answer was: `{answer}`. It cannot be used: {why}. Answer again with a point on image {current} (the current image), or say 'There are none.' if it is not there."
+    )
 }
 
 /// What went wrong building the planner.
@@ -200,7 +240,7 @@ impl Molmo2Planner {
 
     /// Asks for one target on `images` (the current one among them) and reads the answer.
     pub async fn ask(&self, images: &[PromptImage<'_>], query: &TargetQuery, instruction: &str) -> Exchange {
-        self.ask_encoded(images, &self.encode_all(images), query, instruction).await
+        self.ask_encoded(images, &self.encode_all(images), query, instruction, None).await
     }
 
     /// Every image encoded for its data URL; the error names the first that fails.
@@ -219,6 +259,7 @@ impl Molmo2Planner {
         encoded: &Result<Vec<Encoded>, String>,
         query: &TargetQuery,
         instruction: &str,
+        follow_up: Option<&str>,
     ) -> Exchange {
         let current = images.iter().position(|i| i.current).map_or(images.len(), |i| i + 1);
         let current_stamp_s = images.iter().find(|i| i.current).and_then(|i| i.stamp_s);
@@ -245,6 +286,8 @@ impl Molmo2Planner {
             unused: Vec::new(),
             outcome: ExchangeOutcome::Failed,
             error: None,
+            attempt: 1,
+            follow_up: follow_up.map(str::to_owned),
         };
         let encoded = match encoded {
             Ok(e) => e,
@@ -281,6 +324,11 @@ impl Molmo2Planner {
         parts.push(serde_json::json!({"type": "text", "text": prompt}));
         redacted.push(serde_json::json!({"type": "text", "text": prompt}));
         texts.push(prompt);
+        if let Some(text) = follow_up {
+            parts.push(serde_json::json!({"type": "text", "text": text}));
+            redacted.push(serde_json::json!({"type": "text", "text": text}));
+            texts.push(text.to_owned());
+        }
         exchange.prompt = texts.join("\n");
         let body = |content: Vec<serde_json::Value>| {
             serde_json::json!({
@@ -324,7 +372,12 @@ impl Molmo2Planner {
                     exchange.outcome = ExchangeOutcome::None;
                 } else {
                     exchange.outcome = ExchangeOutcome::NoUsablePoint;
-                    let why = if parsed.dropped.is_empty() {
+                    let why = if finish_reason.as_deref() == Some("length") {
+                        format!(
+                            "the answer was cut at max_tokens = {}: raise `max_tokens` in the planner's configuration",
+                            self.config.max_tokens
+                        )
+                    } else if parsed.dropped.is_empty() {
                         "no point".to_owned()
                     } else {
                         let reasons: Vec<String> = parsed.dropped.iter().map(|d| format!("{:?}", d.reason)).collect();
@@ -365,13 +418,33 @@ impl Planner for Molmo2Planner {
             current: true,
         });
         let encoded = self.encode_all(&images);
+        let current = images.len();
         let mut selections = Vec::new();
         let mut raw = Vec::new();
         for query in request.queries {
-            let exchange = self.ask_encoded(&images, &encoded, query, request.instruction).await;
-            tracing::debug!(role = query.role, outcome = ?exchange.outcome, latency_ms = exchange.latency_ms, "molmo2");
+            let mut follow_up: Option<String> = None;
+            let mut attempt = 1;
+            let exchange = loop {
+                let mut exchange =
+                    self.ask_encoded(&images, &encoded, query, request.instruction, follow_up.as_deref()).await;
+                exchange.attempt = attempt;
+                if exchange.outcome == ExchangeOutcome::Points {
+                    if let Some(why) = exchange.used.first().and_then(|p| off_the_table(request.frame, *p)) {
+                        exchange.outcome = ExchangeOutcome::NoUsablePoint;
+                        exchange.error = Some(why);
+                    }
+                }
+                tracing::debug!(role = query.role, attempt, outcome = ?exchange.outcome, latency_ms = exchange.latency_ms, "molmo2");
+                if exchange.outcome != ExchangeOutcome::NoUsablePoint || attempt > self.config.retries_unusable {
+                    break exchange;
+                }
+                follow_up = Some(follow_up_text(&exchange, current));
+                self.transcript.push(exchange);
+                attempt += 1;
+            };
             let answer = exchange.answer.clone().unwrap_or_default();
             raw.push(format!("{}: {}", query.role, answer));
+            let attempts = if attempt == 1 { String::new() } else { format!(" (after {attempt} asks)") };
             let failure = match exchange.outcome {
                 ExchangeOutcome::Points => {
                     selections.push(Selection { role: query.role.clone(), points: exchange.used.clone(), none: false });
@@ -381,22 +454,28 @@ impl Planner for Molmo2Planner {
                     selections.push(Selection { role: query.role.clone(), points: Vec::new(), none: true });
                     None
                 }
-                ExchangeOutcome::NoUsablePoint => Some(format!(
-                    "{}: {}: `{}`",
-                    query.role,
-                    exchange.error.as_deref().unwrap_or("no usable point"),
-                    super::ellipsize(&answer, 200)
-                )),
-                ExchangeOutcome::Failed => Some(format!(
-                    "{}: {}: {}",
-                    query.role,
-                    self.client.endpoint(),
-                    exchange.error.as_deref().unwrap_or("failed")
-                )),
+                ExchangeOutcome::NoUsablePoint => Some(PlannerError::Unusable {
+                    planner: self.name(),
+                    message: format!(
+                        "{}: {}{attempts}: `{}`",
+                        query.role,
+                        exchange.error.as_deref().unwrap_or("no usable point"),
+                        super::ellipsize(&answer, 200)
+                    ),
+                }),
+                ExchangeOutcome::Failed => Some(PlannerError::Failed {
+                    planner: self.name(),
+                    message: format!(
+                        "{}: {}: {}",
+                        query.role,
+                        self.client.endpoint(),
+                        exchange.error.as_deref().unwrap_or("failed")
+                    ),
+                }),
             };
             self.transcript.push(exchange);
-            if let Some(message) = failure {
-                return Err(PlannerError::Failed { planner: self.name(), message });
+            if let Some(e) = failure {
+                return Err(e);
             }
         }
         Ok(SelectAnswer { selections, raw: raw.join("\n") })

@@ -40,9 +40,19 @@ pub struct SeenRequest {
 }
 
 impl SeenRequest {
-    /// The last text part (the prompt after the images).
+    /// The prompt after the images: the last text part, or the one before it when the
+    /// last is an ask-again follow-up.
     pub fn prompt(&self) -> &str {
-        self.texts.last().map_or("", String::as_str)
+        match self.follow_up() {
+            Some(_) => self.texts.iter().rev().nth(1),
+            None => self.texts.last(),
+        }
+        .map_or("", String::as_str)
+    }
+
+    /// The ask-again follow-up (the last text part when it quotes a previous answer).
+    pub fn follow_up(&self) -> Option<&str> {
+        self.texts.last().map(String::as_str).filter(|t| t.starts_with("Your previous answer was"))
     }
 }
 
@@ -51,6 +61,8 @@ impl SeenRequest {
 pub enum Reply {
     /// `200` with a chat completion whose content is this text.
     Answer(String),
+    /// `200` with this text and `finish_reason: length` (cut at `max_tokens`).
+    Cut(String),
     /// This status with `{"error": {"message": ..}}`.
     Status(u16, String),
     /// The reply after sleeping.
@@ -151,26 +163,29 @@ fn respond(request: tiny_http::Request, reply: Reply, model: &str, n: usize) {
             std::thread::sleep(d);
             respond(request, *inner, model, n);
         }
-        Reply::Answer(text) => {
-            let body = serde_json::json!({
-                "id": format!("chatcmpl-{n}"),
-                "object": "chat.completion",
-                "created": 1_765_000_000u64,
-                "model": model,
-                "choices": [{
-                    "index": 0,
-                    "message": {"role": "assistant", "content": text},
-                    "finish_reason": "stop",
-                }],
-                "usage": {"prompt_tokens": 1000, "completion_tokens": 20, "total_tokens": 1020},
-            });
-            let _ = request.respond(json_response(&body, 200));
-        }
+        Reply::Answer(text) => completion(request, text, "stop", model, n),
+        Reply::Cut(text) => completion(request, text, "length", model, n),
         Reply::Status(status, message) => {
             let body = serde_json::json!({"error": {"message": message, "type": "Error", "code": status}});
             let _ = request.respond(json_response(&body, status));
         }
     }
+}
+
+fn completion(request: tiny_http::Request, text: String, finish_reason: &str, model: &str, n: usize) {
+    let body = serde_json::json!({
+        "id": format!("chatcmpl-{n}"),
+        "object": "chat.completion",
+        "created": 1_765_000_000u64,
+        "model": model,
+        "choices": [{
+            "index": 0,
+            "message": {"role": "assistant", "content": text},
+            "finish_reason": finish_reason,
+        }],
+        "usage": {"prompt_tokens": 1000, "completion_tokens": 20, "total_tokens": 1020},
+    });
+    let _ = request.respond(json_response(&body, 200));
 }
 
 impl ChatServer {

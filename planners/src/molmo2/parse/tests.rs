@@ -205,11 +205,11 @@ fn a_single_image_group_without_prefix_is_read_when_unambiguous() {
     assert_eq!(a.points.len(), 2, "{a:?}");
     assert!(near(a.points[0].point, 899.5, 399.5));
     assert_eq!(a.points[1].object_id, 2);
-    // With several images the group keeps its prefix and the tail is malformed.
+    // With several images the group keeps its prefix: image 1, a pair without an id.
     let images = [ImageInfo::context(10, 10), ImageInfo::current(10, 10)];
     let a = parse_answer(r#"<points coords="1 900 400">mug</points>"#, &images);
     assert!(a.points.is_empty());
-    assert_eq!(a.dropped[0].reason, DropReason::Malformed);
+    assert_eq!(a.dropped[0].reason, DropReason::ContextImage { image: 1 });
     // Ids not running 1, 2, ...: a truncated prefixed group, not prefix-less triples.
     let a = parse_answer(r#"<points coords="1 1 900 400 2 911">mug</points>"#, &one(1000, 1000));
     assert_eq!(a.points.len(), 1);
@@ -218,11 +218,60 @@ fn a_single_image_group_without_prefix_is_read_when_unambiguous() {
 }
 
 #[test]
-fn molmo1_with_several_images_has_no_image_index() {
-    let images = [ImageInfo::context(10, 10), ImageInfo::current(10, 10)];
-    let a = parse_answer(r#"<point x="50" y="50">mug</point>"#, &images);
+fn molmo1_with_several_images_is_read_on_the_current_one() {
+    let images = [ImageInfo::context(10, 10), ImageInfo::current(200, 100)];
+    for text in [r#"<point x="50" y="50">mug</point>"#, r#"<point x="50" y="50" alt="mug"/>"#] {
+        let a = parse_answer(text, &images);
+        assert!(a.dropped.is_empty(), "{text}: {a:?}");
+        assert_eq!((a.points.len(), a.points[0].image), (1, 2), "{text}");
+        assert!(a.points[0].image_assumed);
+        assert!(near(a.points[0].point, 99.5, 49.5), "{:?}", a.points[0]);
+    }
+    // Recorded as assumed; a point that names its image is not.
+    let v = serde_json::to_value(parse_answer(r#"<point x="50" y="50">m</point>"#, &images)).unwrap();
+    assert_eq!(v["points"][0]["image_assumed"], true);
+    let v = serde_json::to_value(parse_answer(r#"<points coords="2 1 500 500">m</points>"#, &images)).unwrap();
+    assert!(v["points"][0].get("image_assumed").is_none(), "{v}");
+    // With no current image, or two, the point names no image.
+    let none_current = [ImageInfo::context(10, 10), ImageInfo::context(10, 10)];
+    let two_current = [ImageInfo::current(10, 10), ImageInfo::current(10, 10)];
+    for images in [&none_current[..], &two_current[..]] {
+        let a = parse_answer(r#"<point x="50" y="50">mug</point>"#, images);
+        assert!(a.points.is_empty());
+        assert_eq!(a.dropped[0].reason, DropReason::NoImageIndex);
+    }
+}
+
+#[test]
+fn image_then_pairs_without_ids_are_read() {
+    let images = [ImageInfo::context(1000, 1000), ImageInfo::current(1000, 1000)];
+    let a = parse_answer(r#"<points coords="2 313 576">mug</points>"#, &images);
+    assert!(a.dropped.is_empty(), "{a:?}");
+    assert_eq!((a.points.len(), a.points[0].image, a.points[0].object_id), (1, 2, 1));
+    assert!(near(a.points[0].point, 312.5, 575.5), "{:?}", a.points[0]);
+    // Two pairs (5 numbers); with groups per image.
+    let a = parse_answer(r#"<points coords="1 100 100;2 313 576 600 700">m</points>"#, &images);
+    let ids: Vec<u32> = a.points.iter().map(|p| p.object_id).collect();
+    assert_eq!(ids, vec![1, 2]);
+    assert!(near(a.points[1].point, 599.5, 699.5));
+    assert_eq!(a.dropped[0].reason, DropReason::ContextImage { image: 1 });
+    // 1 + 6 numbers are two triples, not three pairs.
+    let a = parse_answer(r#"<points coords="2 1 100 100 2 200 200">m</points>"#, &images);
+    assert_eq!(a.points.iter().map(|p| p.object_id).collect::<Vec<_>>(), vec![1, 2]);
+    assert!(near(a.points[1].point, 199.5, 199.5));
+    // Unpadded numbers stay a truncated triple.
+    let a = parse_answer(r#"<points coords="2 31 57">m</points>"#, &images);
     assert!(a.points.is_empty());
-    assert_eq!(a.dropped[0].reason, DropReason::NoImageIndex);
+    assert_eq!(a.dropped[0].reason, DropReason::Malformed);
+}
+
+#[test]
+fn four_digit_coordinates_are_read() {
+    let a = parse_answer(r#"<points coords="1 1 0512 1000">m</points>"#, &one(1000, 1000));
+    assert!(a.dropped.is_empty(), "{a:?}");
+    assert!(near(a.points[0].point, 511.5, 999.0), "{:?}", a.points[0]);
+    let a = parse_answer(r#"<points coords="1 1 1001 0100">m</points>"#, &one(1000, 1000));
+    assert_eq!(a.dropped[0].reason, DropReason::OutsideImage);
 }
 
 #[test]
@@ -310,6 +359,10 @@ fn answerish() -> impl Strategy<Value = String> {
         Just(" y=\"".to_owned()),
         Just(" x1=\"".to_owned()),
         Just(" y1=\"".to_owned()),
+        Just(" x2=\"".to_owned()),
+        Just(" y2=\"".to_owned()),
+        Just("<point x=\"50\" y=\"50\"/>".to_owned()),
+        Just("<points coords=\"2 313 576\">".to_owned()),
         Just("\"".to_owned()),
         Just(">".to_owned()),
         Just("/>".to_owned()),
@@ -376,6 +429,24 @@ proptest! {
         let a = parse_answer(&text, &images);
         check_inside(&a, &images)?;
         prop_assert_eq!(a.points.len() + a.dropped.len(), values.len());
+    }
+
+    #[test]
+    fn image_then_pairs_give_one_point_or_drop_each(
+        pairs in prop::collection::vec((0u32..1500, 0u32..1500), 1..8),
+        prefix in 0usize..4,
+        images in images_strategy(),
+    ) {
+        // 2k numbers after the prefix with 2k not a multiple of 3 are pairs.
+        prop_assume!((2 * pairs.len()) % 3 != 0);
+        let coords: Vec<String> = pairs.iter().map(|(x, y)| format!("{x:03} {y:03}")).collect();
+        let text = format!("<points coords=\"{prefix} {}\">x</points>", coords.join(" "));
+        let a = parse_answer(&text, &images);
+        check_inside(&a, &images)?;
+        // On a single image, "1 X Y" may also read as prefix-less triples; the count holds.
+        if !(images.len() == 1 && pairs.len() == 1) {
+            prop_assert_eq!(a.points.len() + a.dropped.len(), pairs.len(), "{}", text);
+        }
     }
 
     #[test]
