@@ -71,13 +71,21 @@ async fn select_one(
     p: &mut Molmo2Planner,
     q: &TargetQuery,
 ) -> (Result<gam_core::planner_wire::SelectAnswer, String>, Vec<serde_json::Value>) {
-    let current = frame(20, 60);
+    select_on(p, q, &frame(20, 60)).await
+}
+
+/// One query on `current`, without context frames: the answer and the transcript.
+async fn select_on(
+    p: &mut Molmo2Planner,
+    q: &TargetQuery,
+    current: &Frame,
+) -> (Result<gam_core::planner_wire::SelectAnswer, String>, Vec<serde_json::Value>) {
     let queries = vec![q.clone()];
     let request = SelectRequest {
         step: "s",
         instruction: "sort",
         queries: &queries,
-        frame: &current,
+        frame: current,
         context: vec![],
         objects: &[],
     };
@@ -361,19 +369,9 @@ async fn unusable_answers_are_asked_again_with_what_was_wrong() {
     assert_eq!(t[0]["finish_reason"], "length");
 
     // A point on the floor beyond the table is asked again.
-    let current = frame_over_the_table();
-    let queries = vec![query("object", "the red block (floor)", QueryForm::Object)];
-    let request = SelectRequest {
-        step: "s",
-        instruction: "sort",
-        queries: &queries,
-        frame: &current,
-        context: vec![],
-        objects: &[],
-    };
-    let a = p.select(&request).await.unwrap();
-    assert_eq!(a.selections[0].points, vec![PixelPoint::new(34.94, 14.98)]);
-    let t = p.take_transcript();
+    let floor = query("object", "the red block (floor)", QueryForm::Object);
+    let (r, t) = select_on(&mut p, &floor, &frame_over_the_table()).await;
+    assert_eq!(r.unwrap().selections[0].points, vec![PixelPoint::new(34.94, 14.98)]);
     assert_eq!(t.len(), 2);
     let why = t[0]["error"].as_str().unwrap();
     assert!(why.contains("off the table") && why.contains("0.30 m below"), "{why}");
