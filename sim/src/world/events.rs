@@ -2,9 +2,29 @@
 
 use super::*;
 
+/// Simulated seconds a person takes per object they put down in an event (a cup over a
+/// block, an object moved); shuffling the blocks under cups takes as long again per block.
+pub const EVENT_S_PER_OBJECT: f64 = 3.0;
+
+/// How long `event` takes the person doing it, in simulated seconds.
+pub fn event_duration_s(event: &SimEvent) -> f64 {
+    let objects = match event {
+        SimEvent::CoverBlocks { covers, shuffle_blocks, .. } => covers.len() * if *shuffle_blocks { 2 } else { 1 },
+        SimEvent::MoveObjects { moves } => moves.len(),
+    };
+    objects as f64 * EVENT_S_PER_OBJECT
+}
+
 impl World {
-    /// Applies a scripted event. Nothing changes when the event is invalid.
+    /// Applies a scripted event, advancing simulated time by [`event_duration_s`]. Nothing
+    /// changes when the event is invalid.
     pub fn apply_event(&mut self, event: &SimEvent) -> Result<(), WorldError> {
+        self.apply_event_now(event)?;
+        self.time_s += event_duration_s(event);
+        Ok(())
+    }
+
+    fn apply_event_now(&mut self, event: &SimEvent) -> Result<(), WorldError> {
         match event {
             SimEvent::CoverBlocks { covers, shuffle_blocks, seed } => {
                 let mut pairs = Vec::new();

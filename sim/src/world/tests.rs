@@ -113,7 +113,11 @@ fn cups_cover_and_hide_blocks_and_shuffle_is_seeded() {
         shuffle_blocks: true,
         seed: 3,
     };
+    let t0 = w.time_s();
     w.apply_event(&ev).unwrap();
+    // A person covering three blocks after shuffling them takes 6 x 3 s.
+    assert!((w.time_s() - t0 - 18.0).abs() < 1e-9, "{}", w.time_s());
+    assert!((w.frame().header.stamp_s - w.time_s()).abs() < 1e-9);
     let objs = w.objects();
     for (block, cup) in [("red", "cup_a"), ("green", "cup_b"), ("blue", "cup_c")] {
         let b = truth(&objs, block);
