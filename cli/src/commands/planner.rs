@@ -116,9 +116,11 @@ pub fn probe(args: ProbeArgs) -> Result<()> {
         .map(|p| Ok((p.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default(), load_rgb(p)?)))
         .collect::<Result<_>>()?;
     let current = load_rgb(&args.image)?;
-    let mut images: Vec<PromptImage<'_>> =
-        context.iter().map(|(label, rgb)| PromptImage { rgb, label, stamp_s: None, current: false }).collect();
-    images.push(PromptImage { rgb: &current, label: "current", stamp_s: None, current: true });
+    let mut images: Vec<PromptImage<'_>> = context
+        .iter()
+        .map(|(label, rgb)| PromptImage { rgb, label, stamp_s: None, current: false, same_view: false })
+        .collect();
+    images.push(PromptImage { rgb: &current, label: "current", stamp_s: None, current: true, same_view: true });
     let query = TargetQuery {
         role: "object".into(),
         text: args.query.clone(),

@@ -377,3 +377,49 @@ async fn unusable_answers_are_asked_again_with_what_was_wrong() {
     assert!(why.contains("off the table") && why.contains("0.30 m below"), "{why}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// A `start_position` query on the current frame with `start` as the context frame.
+async fn ask_start_position(
+    p: &mut Molmo2Planner,
+    start: Frame,
+) -> (Result<gam_core::planner_wire::SelectAnswer, String>, Vec<serde_json::Value>) {
+    let current = frame(20, 60);
+    let queries = vec![query("destination", "where the red block was", QueryForm::StartPosition)];
+    let request = SelectRequest {
+        step: "s",
+        instruction: "restore",
+        queries: &queries,
+        frame: &current,
+        context: vec![ContextFrame { label: "start", stamp_s: 0.0, frame: &start }],
+        objects: &[],
+    };
+    let r = p.select(&request).await.map_err(|e| e.to_string());
+    (r, p.take_transcript())
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn a_start_position_on_an_earlier_image_of_the_same_view_is_used() {
+    let dir = temp_dir("context-points");
+    // Points only on image 1 (the start frame), at the block's centre.
+    let server =
+        ChatServer::start(|_: &SeenRequest| Reply::Answer(r#"<points coords="1 1 443 258">spot</points>"#.into()))
+            .unwrap();
+    let mut p = planner(&server, &dir, |c| c.retries_unusable = 0);
+    let (r, t) = ask_start_position(&mut p, frame(0, 20)).await;
+    assert_eq!(r.unwrap().selections[0].points, vec![PixelPoint::new(34.94, 14.98)]);
+    assert_eq!((t[0]["mapped_from_image"].as_u64(), t[0]["outcome"].as_str()), (Some(1), Some("points")));
+    // A start frame from another pose: its pixels are not the current image's.
+    let mut moved = frame(0, 20);
+    moved.header.T_base_camera.translation_m[0] += 0.05;
+    let (r, t) = ask_start_position(&mut p, moved).await;
+    assert!(r.unwrap_err().contains("no usable answer"));
+    assert!(t[0].get("mapped_from_image").is_none());
+    // Off by configuration.
+    let mut p = planner(&server, &dir, |c| {
+        c.retries_unusable = 0;
+        c.map_context_points = false;
+    });
+    let (r, _) = ask_start_position(&mut p, frame(0, 20)).await;
+    assert!(r.is_err());
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -7,6 +7,7 @@
 //! model = "allenai/Molmo2-8B"
 //! max_tokens = 256
 //! retries_unusable = 2                # ask again when an answer has no usable point
+//! map_context_points = true           # start_position points on an earlier image of the same view
 //!
 //! [image]
 //! encoding = "png"                    # or "jpeg"
@@ -269,6 +270,10 @@ pub struct Molmo2Config {
     /// the answer has no usable point (none on the current image, unreadable, cut at
     /// `max_tokens`, or off the table by the frame's depth).
     pub retries_unusable: u32,
+    /// For `start_position` queries: when the answer points only on an earlier image
+    /// taken from the current view (same camera, intrinsics and pose), use its points on
+    /// the current image (the pixel of a place is the same under a fixed camera).
+    pub map_context_points: bool,
     pub image: ImageConfig,
     pub http: HttpConfig,
     pub auth: AuthConfig,
@@ -283,6 +288,7 @@ impl Default for Molmo2Config {
             max_tokens: 256,
             temperature: 0.0,
             retries_unusable: 2,
+            map_context_points: true,
             image: ImageConfig::default(),
             http: HttpConfig::default(),
             auth: AuthConfig::default(),

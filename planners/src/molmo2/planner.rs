@@ -42,6 +42,9 @@ pub struct PromptImage<'a> {
     pub label: &'a str,
     pub stamp_s: Option<f64>,
     pub current: bool,
+    /// A context frame taken by the same camera from the same pose as the current one
+    /// (same intrinsics and `T_base_camera`): its pixels are the current image's.
+    pub same_view: bool,
 }
 
 /// An image as it was sent, for the record.
@@ -105,6 +108,10 @@ pub struct Exchange {
     pub unused: Vec<PixelPoint>,
     pub outcome: ExchangeOutcome,
     pub error: Option<String>,
+    /// The answer pointed only on this earlier image (1-based), taken from the current
+    /// view: its points were used on the current image (`map_context_points`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mapped_from_image: Option<usize>,
     /// Which ask of this query it is, from 1 (asks again after unusable answers).
     #[serde(default = "first_attempt")]
     pub attempt: u32,
@@ -115,6 +122,17 @@ pub struct Exchange {
 
 fn first_attempt() -> u32 {
     1
+}
+
+/// Whether two frames are from the same camera and pose: same camera name and intrinsics,
+/// `T_base_camera` within 1 mm and 1e-4 in each quaternion component.
+fn same_view(a: &gam_core::wire::FrameHeader, b: &gam_core::wire::FrameHeader) -> bool {
+    let close = |x: &[f64], y: &[f64], tol: f64| x.iter().zip(y).all(|(p, q)| (p - q).abs() <= tol);
+    a.camera == b.camera
+        && a.intrinsics == b.intrinsics
+        && close(&a.T_base_camera.translation_m, &b.T_base_camera.translation_m, 1e-3)
+        && (close(&a.T_base_camera.rotation_wxyz, &b.T_base_camera.rotation_wxyz, 1e-4)
+            || close(&a.T_base_camera.rotation_wxyz, &b.T_base_camera.rotation_wxyz.map(|v| -v), 1e-4))
 }
 
 /// Why the first used point of an answer cannot be the target, from the frame's depth:
@@ -243,6 +261,35 @@ impl Molmo2Planner {
         self.ask_encoded(images, &self.encode_all(images), query, instruction, None).await
     }
 
+    /// The first object's points on an earlier image of the current view, for a query whose
+    /// target is a place that image shows as well as the current one (`start_position`),
+    /// when `map_context_points` is on: (the image, the points).
+    fn context_points(
+        &self,
+        parsed: &ParsedAnswer,
+        images: &[PromptImage<'_>],
+        form: QueryForm,
+    ) -> Option<(usize, Vec<PixelPoint>)> {
+        if !self.config.map_context_points || form != QueryForm::StartPosition {
+            return None;
+        }
+        let on_view = |d: &&super::parse::DroppedPoint| match d.reason {
+            super::parse::DropReason::ContextImage { image } => {
+                images.get(image.wrapping_sub(1)).is_some_and(|i| i.same_view) && d.point.is_some()
+            }
+            _ => false,
+        };
+        let first = parsed.dropped.iter().find(on_view)?;
+        let points = parsed
+            .dropped
+            .iter()
+            .filter(on_view)
+            .filter(|d| d.image == first.image && d.object_id == first.object_id)
+            .filter_map(|d| d.point)
+            .collect();
+        Some((first.image?, points))
+    }
+
     /// Every image encoded for its data URL; the error names the first that fails.
     fn encode_all(&self, images: &[PromptImage<'_>]) -> Result<Vec<Encoded>, String> {
         images
@@ -288,6 +335,7 @@ impl Molmo2Planner {
             error: None,
             attempt: 1,
             follow_up: follow_up.map(str::to_owned),
+            mapped_from_image: None,
         };
         let encoded = match encoded {
             Ok(e) => e,
@@ -370,6 +418,10 @@ impl Molmo2Planner {
                     exchange.outcome = ExchangeOutcome::Points;
                 } else if parsed.none {
                     exchange.outcome = ExchangeOutcome::None;
+                } else if let Some((image, points)) = self.context_points(&parsed, images, query.form) {
+                    exchange.used = points;
+                    exchange.mapped_from_image = Some(image);
+                    exchange.outcome = ExchangeOutcome::Points;
                 } else {
                     exchange.outcome = ExchangeOutcome::NoUsablePoint;
                     let why = if finish_reason.as_deref() == Some("length") {
@@ -409,13 +461,20 @@ impl Planner for Molmo2Planner {
         let mut images: Vec<PromptImage<'_>> = request
             .context
             .iter()
-            .map(|c| PromptImage { rgb: &c.frame.rgb, label: c.label, stamp_s: Some(c.stamp_s), current: false })
+            .map(|c| PromptImage {
+                rgb: &c.frame.rgb,
+                label: c.label,
+                stamp_s: Some(c.stamp_s),
+                current: false,
+                same_view: same_view(&c.frame.header, &request.frame.header),
+            })
             .collect();
         images.push(PromptImage {
             rgb: &request.frame.rgb,
             label: "current",
             stamp_s: Some(request.frame.header.stamp_s),
             current: true,
+            same_view: true,
         });
         let encoded = self.encode_all(&images);
         let current = images.len();
@@ -514,8 +573,8 @@ mod tests {
     #[test]
     fn captions_say_which_image_and_when() {
         let rgb = Rgb8Image::filled(4, 4, 0);
-        let start = PromptImage { rgb: &rgb, label: "start", stamp_s: Some(0.0), current: false };
-        let now = PromptImage { rgb: &rgb, label: "current", stamp_s: Some(12.34), current: true };
+        let start = PromptImage { rgb: &rgb, label: "start", stamp_s: Some(0.0), current: false, same_view: true };
+        let now = PromptImage { rgb: &rgb, label: "current", stamp_s: Some(12.34), current: true, same_view: true };
         assert_eq!(
             caption(1, &start, Some(12.34)),
             "Image 1 is an earlier image (`start`), taken at t = 0.0 s (12.3 s before the current image)."
