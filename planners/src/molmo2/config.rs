@@ -33,7 +33,18 @@
 //! Template variables: `{query}` (the query text), `{current}` (the current image's
 //! 1-based index in the prompt), `{in_current}` (empty with one image, otherwise
 //! ` in image N`), `{instruction}` (the task's instruction), `{images}` (how many images the
-//! prompt has). An unknown variable is an error at load time naming the template.
+//! prompt has), `{one_of}` (for `any_remaining` with candidates: ` (one of: the yellow
+//! block, the orange cylinder, the purple block; no other object counts)`, else empty) and
+//! `{spot}` (for `free_spot`: the spot in image terms, `the free spot on the table in the
+//! upper left of image 2`, from its position and the camera; the query text and
+//! `{in_current}` when it does not project into the image). An unknown variable is an
+//! error at load time naming the template.
+//!
+//! Why the defaults read so: a VLM reads a prompt literally. "An object on the table that
+//! is not in the bin" says nothing of which objects count, so distractors get pointed at:
+//! `{one_of}` names the scenario's candidates. A scenario states free spots in the robot's
+//! frame ("front right of the table"), which the camera facing the robot sees in the upper
+//! left of the image: `{spot}` says where it is in the image instead.
 
 use std::path::{Path, PathBuf};
 
@@ -48,7 +59,7 @@ pub const DEFAULT_API_KEY_ENV: &str = "GAM_MOLMO2_API_KEY";
 pub const CHAT_COMPLETIONS: &str = "/v1/chat/completions";
 
 /// The template variables.
-pub const TEMPLATE_VARIABLES: &[&str] = &["query", "current", "in_current", "instruction", "images"];
+pub const TEMPLATE_VARIABLES: &[&str] = &["query", "current", "in_current", "instruction", "images", "one_of", "spot"];
 
 /// What went wrong reading a configuration.
 #[derive(Debug, thiserror::Error)]
@@ -160,8 +171,8 @@ impl Default for PromptTemplates {
             start_position: format!(
                 "Point to the spot on the table in image {{current}} that is {{query}}; the earlier images show it there.{NONE_LINE}"
             ),
-            any_remaining: format!("Point to {{query}}{{in_current}}.{NONE_LINE}"),
-            free_spot: format!("Point to {{query}}{{in_current}}.{NONE_LINE}"),
+            any_remaining: format!("Point to {{query}}{{in_current}}{{one_of}}.{NONE_LINE}"),
+            free_spot: format!("Point to {{spot}}.{NONE_LINE}"),
         }
     }
 }
@@ -195,6 +206,10 @@ pub struct TemplateVars<'a> {
     pub current: usize,
     pub images: usize,
     pub instruction: &'a str,
+    /// `{one_of}`, already phrased (empty when the query has no candidates).
+    pub one_of: &'a str,
+    /// `{spot}`, already phrased; empty gives the query text and `{in_current}`.
+    pub spot: &'a str,
 }
 
 /// Fills a template; unknown variables stay as written (they are refused at load time).
@@ -217,6 +232,14 @@ pub fn render(template: &str, vars: &TemplateVars<'_>) -> String {
                     "current" => out.push_str(&vars.current.to_string()),
                     "images" => out.push_str(&vars.images.to_string()),
                     "instruction" => out.push_str(vars.instruction),
+                    "one_of" => out.push_str(vars.one_of),
+                    "spot" if !vars.spot.is_empty() => out.push_str(vars.spot),
+                    "spot" => {
+                        out.push_str(vars.query);
+                        if vars.images > 1 {
+                            out.push_str(&format!(" in image {}", vars.current));
+                        }
+                    }
                     _ if vars.images > 1 => out.push_str(&format!(" in image {}", vars.current)),
                     _ => {}
                 }
@@ -395,7 +418,8 @@ mod tests {
 
     #[test]
     fn the_default_object_prompt_is_the_model_cards() {
-        let vars = TemplateVars { query: "the red block", current: 1, images: 1, instruction: "" };
+        let vars =
+            TemplateVars { query: "the red block", current: 1, images: 1, instruction: "", one_of: "", spot: "" };
         assert_eq!(
             render(&PromptTemplates::default().object, &vars),
             "Point to the red block.\nPlease say 'There are none.' if it is not in the image."
@@ -405,8 +429,10 @@ mod tests {
             render(&PromptTemplates::default().object, &vars),
             "Point to the red block in image 2.\nPlease say 'There are none.' if it is not in the image."
         );
-        let vars = TemplateVars { query: "q", current: 3, images: 3, instruction: "do it" };
+        let vars = TemplateVars { query: "q", current: 3, images: 3, instruction: "do it", one_of: " (o)", spot: "" };
         assert_eq!(render("{{x}} {instruction} {images} {current} {nope", &vars), "{x} do it 3 3 {nope");
+        assert_eq!(render("{one_of}|{spot}", &vars), " (o)|q in image 3");
+        assert_eq!(render("{spot}", &TemplateVars { spot: "the spot", ..vars }), "the spot");
     }
 
     #[test]
@@ -453,7 +479,7 @@ object = "Find {query}."
         let e = Molmo2Config::from_toml("url = \"http://h\"\n[prompts]\nobject = \"Point to {qeury}.\"\n", "p.toml")
             .unwrap_err()
             .to_string();
-        assert_eq!(e, "p.toml: `prompts.object`: unknown variable `{qeury}` (known: query, current, in_current, instruction, images)");
+        assert_eq!(e, "p.toml: `prompts.object`: unknown variable `{qeury}` (known: query, current, in_current, instruction, images, one_of, spot)");
         let e = Molmo2Config::from_toml("model = \"m\"\n", "p.toml").unwrap_err().to_string();
         assert!(e.contains("`url`"), "{e}");
         let e = Molmo2Config::from_toml("url = \"ftp://h\"\n", "p.toml").unwrap_err().to_string();

@@ -124,6 +124,59 @@ fn first_attempt() -> u32 {
     1
 }
 
+/// What a query's prompt says besides its text (the `{instruction}`, `{one_of}` and
+/// `{spot}` template variables).
+#[derive(Debug, Clone)]
+struct QueryWords<'a> {
+    instruction: &'a str,
+    one_of: String,
+    spot: String,
+}
+
+/// `{one_of}`: an `any_remaining` query's candidates in words, from the object
+/// descriptions (`the yellow block`); empty without candidates.
+fn one_of(query: &TargetQuery, objects: &[gam_core::planner_wire::ObjectDescription]) -> String {
+    if query.form != QueryForm::AnyRemaining || query.candidates.is_empty() {
+        return String::new();
+    }
+    let names: Vec<String> = query
+        .candidates
+        .iter()
+        .map(|id| match objects.iter().find(|o| &o.id == id) {
+            Some(o) => format!("the {} {}", o.color, o.kind.name()),
+            None => format!("the {}", id.replace('_', " ")),
+        })
+        .collect();
+    format!(" (one of: {}; no other object counts)", names.join(", "))
+}
+
+/// `{spot}`: a `free_spot` query's place in image terms, from its `position_m` on the
+/// table (z = 0) projected by the current frame's camera: a third of the image across
+/// (left, centre, right) and a half down (upper, lower), `the free spot on the table in
+/// the upper left of image 2` (`of the image` with one image). Empty when the query has
+/// no position or it falls outside the image.
+fn spot(query: &TargetQuery, frame: &gam_core::wire::Frame, current: usize, images: usize) -> String {
+    let Some([x, y]) = query.position_m.filter(|_| query.form == QueryForm::FreeSpot) else {
+        return String::new();
+    };
+    let camera = frame.camera();
+    let (w, h) = (f64::from(camera.intrinsics.width_px), f64::from(camera.intrinsics.height_px));
+    let Some((p, depth_m)) = camera.project_base(&gam_core::nalgebra::Point3::new(x, y, 0.0)) else {
+        return String::new();
+    };
+    if depth_m <= 0.0 || !p.is_inside(camera.intrinsics.width_px, camera.intrinsics.height_px) {
+        return String::new();
+    }
+    let across = match (p.x_px + 0.5) / w {
+        f if f < 1.0 / 3.0 => "left",
+        f if f < 2.0 / 3.0 => "centre",
+        _ => "right",
+    };
+    let down = if (p.y_px + 0.5) / h < 0.5 { "upper" } else { "lower" };
+    let image = if images > 1 { format!("image {current}") } else { "the image".to_owned() };
+    format!("the free spot on the table in the {down} {across} of {image}")
+}
+
 /// Whether two frames are from the same camera and pose: same camera name and intrinsics,
 /// `T_base_camera` within 1 mm and 1e-4 in each quaternion component.
 fn same_view(a: &gam_core::wire::FrameHeader, b: &gam_core::wire::FrameHeader) -> bool {
@@ -258,7 +311,8 @@ impl Molmo2Planner {
 
     /// Asks for one target on `images` (the current one among them) and reads the answer.
     pub async fn ask(&self, images: &[PromptImage<'_>], query: &TargetQuery, instruction: &str) -> Exchange {
-        self.ask_encoded(images, &self.encode_all(images), query, instruction, None).await
+        let words = QueryWords { instruction, one_of: String::new(), spot: String::new() };
+        self.ask_encoded(images, &self.encode_all(images), query, &words, None).await
     }
 
     /// The first object's points on an earlier image of the current view, for a query whose
@@ -305,13 +359,23 @@ impl Molmo2Planner {
         images: &[PromptImage<'_>],
         encoded: &Result<Vec<Encoded>, String>,
         query: &TargetQuery,
-        instruction: &str,
+        words: &QueryWords<'_>,
         follow_up: Option<&str>,
     ) -> Exchange {
         let current = images.iter().position(|i| i.current).map_or(images.len(), |i| i + 1);
         let current_stamp_s = images.iter().find(|i| i.current).and_then(|i| i.stamp_s);
         let template = self.config.prompts.get(query.form);
-        let prompt = render(template, &TemplateVars { query: &query.text, current, images: images.len(), instruction });
+        let prompt = render(
+            template,
+            &TemplateVars {
+                query: &query.text,
+                current,
+                images: images.len(),
+                instruction: words.instruction,
+                one_of: &words.one_of,
+                spot: &words.spot,
+            },
+        );
         let mut exchange = Exchange {
             planner: self.name(),
             role: query.role.clone(),
@@ -483,9 +547,13 @@ impl Planner for Molmo2Planner {
         for query in request.queries {
             let mut follow_up: Option<String> = None;
             let mut attempt = 1;
+            let words = QueryWords {
+                instruction: request.instruction,
+                one_of: one_of(query, request.objects),
+                spot: spot(query, request.frame, current, images.len()),
+            };
             let exchange = loop {
-                let mut exchange =
-                    self.ask_encoded(&images, &encoded, query, request.instruction, follow_up.as_deref()).await;
+                let mut exchange = self.ask_encoded(&images, &encoded, query, &words, follow_up.as_deref()).await;
                 exchange.attempt = attempt;
                 if exchange.outcome == ExchangeOutcome::Points {
                     if let Some(why) = exchange.used.first().and_then(|p| off_the_table(request.frame, *p)) {
@@ -580,6 +648,68 @@ mod tests {
             "Image 1 is an earlier image (`start`), taken at t = 0.0 s (12.3 s before the current image)."
         );
         assert_eq!(caption(2, &now, Some(12.34)), "Image 2 is the current image, taken at t = 12.3 s.");
+    }
+
+    fn query(form: QueryForm, candidates: &[&str], position_m: Option<[f64; 2]>) -> TargetQuery {
+        TargetQuery {
+            role: "r".into(),
+            text: "the free spot at the front right of the table".into(),
+            form,
+            referent: None,
+            candidates: candidates.iter().map(|c| c.to_string()).collect(),
+            position_m,
+        }
+    }
+
+    #[test]
+    fn candidates_are_named_in_words() {
+        use gam_core::planner_wire::ObjectDescription;
+        use gam_core::wire::ObjectKind;
+        let objects = [
+            ObjectDescription { id: "y".into(), kind: ObjectKind::Block, color: "yellow".into(), size_m: [0.04; 3] },
+            ObjectDescription { id: "o".into(), kind: ObjectKind::Cylinder, color: "orange".into(), size_m: [0.04; 3] },
+        ];
+        let q = query(QueryForm::AnyRemaining, &["y", "o", "purple_block"], None);
+        assert_eq!(
+            one_of(&q, &objects),
+            " (one of: the yellow block, the orange cylinder, the purple block; no other object counts)"
+        );
+        assert_eq!(one_of(&query(QueryForm::AnyRemaining, &[], None), &objects), "");
+        assert_eq!(one_of(&query(QueryForm::Object, &["y"], None), &objects), "");
+    }
+
+    #[test]
+    fn free_spots_are_placed_in_image_terms() {
+        // The camera in front of the robot looking back at the table: the robot's front
+        // right (x 0.3, y -0.3) is the image's top left.
+        let camera = gam_core::CameraModel::look_at(
+            "front",
+            gam_core::Intrinsics::from_hfov(640, 480, 60f64.to_radians()),
+            gam_core::nalgebra::Point3::new(1.35, 0.0, 0.75),
+            gam_core::nalgebra::Point3::new(0.45, 0.0, 0.0),
+        );
+        let frame = gam_core::wire::Frame {
+            header: gam_core::wire::FrameHeader {
+                v: 2,
+                camera: "front".into(),
+                seq: 0,
+                stamp_s: 0.0,
+                intrinsics: camera.intrinsics,
+                T_base_camera: camera.T_base_camera.clone(),
+            },
+            rgb: Rgb8Image::filled(640, 480, 0),
+            depth: gam_core::DepthImage::filled(640, 480, 1.0),
+            instance: None,
+        };
+        let spot_at =
+            |x: f64, y: f64, images: usize| spot(&query(QueryForm::FreeSpot, &[], Some([x, y])), &frame, 2, images);
+        assert_eq!(spot_at(0.3, -0.3, 2), "the free spot on the table in the upper left of image 2");
+        assert_eq!(spot_at(0.3, 0.3, 1), "the free spot on the table in the upper right of the image");
+        assert_eq!(spot_at(0.3, 0.0, 1), "the free spot on the table in the upper centre of the image");
+        assert_eq!(spot_at(0.66, 0.34, 1), "the free spot on the table in the lower right of the image");
+        // Behind the camera or off the image: no spot phrase (the template falls back).
+        assert_eq!(spot_at(5.0, 0.0, 1), "");
+        assert_eq!(spot(&query(QueryForm::Object, &[], Some([0.3, 0.0])), &frame, 1, 1), "");
     }
 
     #[test]
