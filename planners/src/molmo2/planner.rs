@@ -695,7 +695,7 @@ mod tests {
                 seq: 0,
                 stamp_s: 0.0,
                 intrinsics: camera.intrinsics,
-                T_base_camera: camera.T_base_camera.clone(),
+                T_base_camera: camera.T_base_camera,
             },
             rgb: Rgb8Image::filled(640, 480, 0),
             depth: gam_core::DepthImage::filled(640, 480, 1.0),
