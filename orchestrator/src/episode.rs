@@ -96,6 +96,26 @@ pub struct StepLine {
     pub cause: Option<StepCause>,
     /// Skill goals sent for this step.
     pub attempts: u32,
+    /// Where the step's placed object came to rest, for a step that puts a known object on
+    /// a spot (`start_position`, `free_spot`); absent otherwise and when not measured.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub placement: Option<StepPlacement>,
+}
+
+/// How far a step's placed object rests from the spot it was to be put on.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct StepPlacement {
+    /// Distance in the table plane (x, y), metres.
+    pub error_m: f64,
+    /// The scenario's tolerance for it (`placed_near`, `near_start`, else 0.05 m).
+    pub tolerance_m: f64,
+}
+
+impl StepPlacement {
+    /// Whether the object rests farther than the tolerance from its spot.
+    pub fn missed(&self) -> bool {
+        self.error_m > self.tolerance_m
+    }
 }
 
 /// One episode.

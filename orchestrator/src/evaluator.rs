@@ -98,6 +98,19 @@ pub trait Evaluator: Send + Sync {
     /// person is asked to.
     async fn perform(&self, world: &WorldClient, at: &EventAt<'_>) -> Result<(), EvaluatorError>;
 
+    /// How far the step's placed object rests from its spot now, for a step that puts a
+    /// known object on a spot; `None` when the evaluator cannot tell (no truth) or the
+    /// step places nothing.
+    async fn placement(
+        &self,
+        world: &WorldClient,
+        trial: &Trial,
+        step: &Step,
+    ) -> Result<Option<crate::episode::StepPlacement>, EvaluatorError> {
+        let _ = (world, trial, step);
+        Ok(None)
+    }
+
     /// Whether scored step `iteration` of `step` is completed now, and why not.
     async fn score(
         &self,
@@ -334,6 +347,20 @@ impl Evaluator for SimEvaluator {
     async fn perform(&self, world: &WorldClient, at: &EventAt<'_>) -> Result<(), EvaluatorError> {
         world.event(at.event).await?;
         Ok(())
+    }
+
+    async fn placement(
+        &self,
+        world: &WorldClient,
+        trial: &Trial,
+        step: &Step,
+    ) -> Result<Option<crate::episode::StepPlacement>, EvaluatorError> {
+        let Some(target) = gam_scenarios::meaning::placement_target(trial, step, &self.start) else {
+            return Ok(None);
+        };
+        let now = world.truth(&[]).await?.objects;
+        Ok(gam_scenarios::meaning::placement_error_m(&target, &now)
+            .map(|error_m| crate::episode::StepPlacement { error_m, tolerance_m: target.tolerance_m }))
     }
 
     async fn score(

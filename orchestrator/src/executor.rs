@@ -233,6 +233,7 @@ async fn run_episode_in(
                     completed: false,
                     cause: Some(StepCause::Skipped),
                     attempts: 0,
+                    placement: None,
                 });
             }
             stream.emit(EpisodeEvent::StepSkipped {
@@ -280,11 +281,20 @@ async fn run_episode_in(
                 state,
             });
             all_ok &= completed;
+            let placement = if attempts > 0 {
+                c.evaluator
+                    .placement(&c.world, trial, step)
+                    .await
+                    .map_err(|e| EpisodeError::Evaluator(e.to_string()))?
+            } else {
+                None
+            };
             lines.push(StepLine {
                 id,
                 completed,
                 cause: if completed { None } else { cause.or(Some(StepCause::NotAchieved)) },
                 attempts,
+                placement,
             });
             if cause == Some(StepCause::Lost) {
                 aborted = true;

@@ -338,6 +338,30 @@ fn validate(f: &ScenarioFile, src: &str, file: &str) -> Result<(), ScenarioError
                 }
                 SuccessDecl::NearStart { object, .. } => c.object_ref(object, &ids, &format!("{field}.object"))?,
                 SuccessDecl::Uncovered(b) => c.object_ref(b, &ids, &field)?,
+                SuccessDecl::PlacedNear { tolerance_m } => {
+                    if !(tolerance_m.is_finite() && *tolerance_m > 0.0) {
+                        return Err(c.at(
+                            &s.id,
+                            &format!("{field}.placed_near.tolerance_m"),
+                            format!("expected metres > 0, got {tolerance_m}"),
+                            None,
+                        ));
+                    }
+                    let place =
+                        s.targets.values().any(|t| matches!(t.form, QueryForm::StartPosition | QueryForm::FreeSpot));
+                    let object = s
+                        .targets
+                        .get("object")
+                        .is_some_and(|t| matches!(t.form, QueryForm::Object | QueryForm::CoveringCup));
+                    if !(place && object) {
+                        return Err(c.at(
+                            &s.id,
+                            &format!("{field}.placed_near"),
+                            "needs an `object` target of form object or covering_cup and a destination of form start_position or free_spot".into(),
+                            None,
+                        ));
+                    }
+                }
                 SuccessDecl::InsideCount { objects, container } => {
                     c.object_ref(container, &ids, &format!("{field}.container"))?;
                     for o in objects {
@@ -442,10 +466,26 @@ pub use gam_core::planner_wire::TargetQuery;
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "type", rename_all = "snake_case")]
 pub enum Success {
-    Inside { object: String, container: String },
-    NearStart { object: String, tolerance_m: f64 },
-    Uncovered { block: String },
-    InsideCount { objects: Vec<String>, container: String },
+    Inside {
+        object: String,
+        container: String,
+    },
+    NearStart {
+        object: String,
+        tolerance_m: f64,
+    },
+    Uncovered {
+        block: String,
+    },
+    InsideCount {
+        objects: Vec<String>,
+        container: String,
+    },
+    /// The step's placed object rests within `tolerance_m` of its destination spot
+    /// ([`meaning::placement_target`]).
+    PlacedNear {
+        tolerance_m: f64,
+    },
 }
 
 /// A step of one trial.

@@ -77,6 +77,68 @@ pub fn right_target<'a>(query: &TargetQuery, start: &'a [ObjectTruth], now: &'a 
     target.unwrap_or(RightTarget::Unknown)
 }
 
+/// Where the report measures a placement when a step says no tolerance.
+pub const DEFAULT_PLACEMENT_TOLERANCE_M: f64 = 0.05;
+
+/// What a step puts where: the object it moves and the spot it should end on.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlacementTarget {
+    /// The placed object: the step's `object` target (an `object` query's referent, or
+    /// the cup the trial's `cover_blocks` event put over a `covering_cup` query's block).
+    pub object: String,
+    /// The spot (base x, y): a `start_position` target's start pose, a `free_spot`'s
+    /// position.
+    pub xy_m: [f64; 2],
+    /// The step's `placed_near` or `near_start` tolerance, else
+    /// [`DEFAULT_PLACEMENT_TOLERANCE_M`].
+    pub tolerance_m: f64,
+}
+
+/// The cup the trial's `cover_blocks` event puts over `block`.
+fn covering_cup_of<'t>(trial: &'t Trial, block: &str) -> Option<&'t str> {
+    trial.events.iter().find_map(|e| match &e.event {
+        gam_core::wire::SimEvent::CoverBlocks { covers, .. } => {
+            covers.iter().find(|c| c.block == block).map(|c| c.cup.as_str())
+        }
+        gam_core::wire::SimEvent::MoveObjects { .. } => None,
+    })
+}
+
+/// The placement a step makes, when it moves a known object to a spot (a
+/// `start_position` or `free_spot` target); `None` otherwise (a destination object such
+/// as a bowl, or an object chosen at run time).
+pub fn placement_target(trial: &Trial, step: &Step, start: &[ObjectTruth]) -> Option<PlacementTarget> {
+    let object_query = step.targets.iter().find(|t| t.role == "object")?;
+    let object = match object_query.form {
+        QueryForm::Object => object_query.referent.clone()?,
+        QueryForm::CoveringCup => covering_cup_of(trial, object_query.referent.as_deref()?)?.to_owned(),
+        _ => return None,
+    };
+    let xy_m = step.targets.iter().find_map(|t| match t.form {
+        QueryForm::StartPosition => find(start, t.referent.as_deref()).map(xy_of),
+        QueryForm::FreeSpot => t.position_m,
+        _ => None,
+    })?;
+    let tolerance_m = step
+        .success
+        .iter()
+        .find_map(|s| match s {
+            Success::PlacedNear { tolerance_m } => Some(*tolerance_m),
+            Success::NearStart { object: o, tolerance_m } if *o == object => Some(*tolerance_m),
+            _ => None,
+        })
+        .unwrap_or(DEFAULT_PLACEMENT_TOLERANCE_M);
+    Some(PlacementTarget { object, xy_m, tolerance_m })
+}
+
+/// How far `target`'s object rests from its spot now (metres, in x, y); `None` when the
+/// object is held or not in the scene.
+pub fn placement_error_m(target: &PlacementTarget, now: &[ObjectTruth]) -> Option<f64> {
+    let o = find(now, Some(&target.object)).filter(|o| !o.held)?;
+    let [x, y] = xy_of(o);
+    Some((x - target.xy_m[0]).hypot(y - target.xy_m[1]))
+}
+
 /// The cups that could cover something now: every cup not held.
 pub fn cups(now: &[ObjectTruth]) -> impl Iterator<Item = &ObjectTruth> {
     now.iter().filter(|o| o.kind == ObjectKind::Cup && !o.held)
@@ -130,6 +192,15 @@ impl StepCheck {
                     });
                 }
                 Success::Uncovered { block } => uncovered.push(block.clone()),
+                Success::PlacedNear { .. } => {
+                    let t = placement_target(trial, step, start)
+                        .ok_or_else(|| format!("step `{}`: placed_near needs an object and a spot", step.id))?;
+                    predicates.push(Predicate::Near {
+                        object: t.object.clone(),
+                        position_m: t.xy_m,
+                        tolerance_m: t.tolerance_m,
+                    });
+                }
                 Success::InsideCount { objects, container } => {
                     let from = predicates.len();
                     for o in objects {
@@ -240,6 +311,46 @@ mod tests {
             }
             other => panic!("{other:?}"),
         }
+    }
+
+    fn builtin_trial(name: &str) -> Trial {
+        let s = crate::builtin().unwrap().into_iter().find(|s| s.name() == name).unwrap();
+        s.trial(crate::Variant::Id, 0, s.trial_seed(0, crate::Variant::Id, 0)).unwrap()
+    }
+
+    #[test]
+    fn placements_name_the_moved_object_and_its_spot() {
+        // uncover_rgb: the cup the cover event put over the red block, to the free spot.
+        let t = builtin_trial("uncover_rgb");
+        let p = placement_target(&t, &t.steps[0], &[]).unwrap();
+        assert_eq!((p.object.as_str(), p.xy_m, p.tolerance_m), ("cup_a", [0.3, -0.3], DEFAULT_PLACEMENT_TOLERANCE_M));
+        // restore_layout: the block back to its start pose, with the step's tolerance.
+        let t = builtin_trial("restore_layout");
+        let mut start = truth("red_block", ObjectKind::Block, None);
+        start.pose.translation_m = [0.5, 0.1, 0.0];
+        let p = placement_target(&t, &t.steps[0], std::slice::from_ref(&start)).unwrap();
+        assert_eq!((p.object.as_str(), p.xy_m, p.tolerance_m), ("red_block", [0.5, 0.1], 0.04));
+        let mut now = start.clone();
+        now.pose.translation_m = [0.53, 0.14, 0.0];
+        assert!((placement_error_m(&p, &[now.clone()]).unwrap() - 0.05).abs() < 1e-9);
+        now.held = true;
+        assert_eq!(placement_error_m(&p, &[now]), None, "held: not placed");
+        // sort_into_bowls: the destination is a bowl, not a spot.
+        let t = builtin_trial("sort_into_bowls");
+        assert_eq!(placement_target(&t, &t.steps[0], &[]), None);
+    }
+
+    #[test]
+    fn placed_near_is_a_near_predicate_on_the_placed_object() {
+        let mut t = builtin_trial("uncover_rgb");
+        t.steps[0].success.push(Success::PlacedNear { tolerance_m: 0.03 });
+        let check = StepCheck::new(&t, &t.steps[0], &[]).unwrap();
+        assert!(check.predicates.contains(&Predicate::Near {
+            object: "cup_a".into(),
+            position_m: [0.3, -0.3],
+            tolerance_m: 0.03
+        }));
+        assert_eq!(placement_target(&t, &t.steps[0], &[]).unwrap().tolerance_m, 0.03);
     }
 
     #[test]

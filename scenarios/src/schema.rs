@@ -206,6 +206,9 @@ pub enum SuccessDecl {
     },
     /// The block is no longer covered.
     Uncovered(#[schemars(with = "String")] Spanned<String>),
+    /// The step's placed object (its `object` target) rests within `tolerance_m` of the
+    /// step's destination spot (its `start_position` or `free_spot` target).
+    PlacedNear { tolerance_m: f64 },
     /// At least as many of the objects as this iteration's number are inside the container.
     InsideCount {
         #[schemars(with = "Vec<String>")]

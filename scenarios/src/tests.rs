@@ -128,3 +128,29 @@ fn the_shipped_files_match_the_embedded_ones() {
     let from_disk = load_path(dir).unwrap();
     assert_eq!(from_disk.len(), 4);
 }
+
+#[test]
+fn placed_near_needs_a_placed_object_and_a_spot() {
+    let uncover = BUILTIN.iter().find(|(n, _)| *n == "uncover_rgb.toml").unwrap().1;
+    let ok = uncover.replacen(
+        "success = [{ uncovered = \"red_block\" }]",
+        "success = [{ uncovered = \"red_block\" }, { placed_near = { tolerance_m = 0.05 } }]",
+        1,
+    );
+    let s = load_str(&ok, "uncover.toml").unwrap();
+    let t = s.trial(Variant::Id, 0, 1).unwrap();
+    assert_eq!(t.steps[0].success[1], Success::PlacedNear { tolerance_m: 0.05 });
+    // A bowl is not a spot.
+    let bad = sort_src().replacen(
+        "success = [{ inside = { object = \"red_block\", container = \"red_bowl\" } }]",
+        "success = [{ placed_near = { tolerance_m = 0.05 } }]",
+        1,
+    );
+    assert_ne!(bad, sort_src(), "the sort task's first success line changed");
+    let err = load_str(&bad, "sort.toml").unwrap_err();
+    assert_eq!(err.field.as_deref(), Some("steps[0].success[0].placed_near"), "{err}");
+    assert!(err.message.contains("start_position or free_spot"), "{err}");
+    let zero = ok.replacen("tolerance_m = 0.05", "tolerance_m = 0.0", 1);
+    let err = load_str(&zero, "uncover.toml").unwrap_err();
+    assert_eq!(err.field.as_deref(), Some("steps[0].success[1].placed_near.tolerance_m"), "{err}");
+}

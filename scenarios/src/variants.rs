@@ -380,6 +380,7 @@ fn draw(s: &Scenario, variant: Variant, trial: u32, seed: u64) -> Result<Trial, 
                         Success::NearStart { object: object.get_ref().clone(), tolerance_m: *tolerance_m }
                     }
                     SuccessDecl::Uncovered(b) => Success::Uncovered { block: b.get_ref().clone() },
+                    SuccessDecl::PlacedNear { tolerance_m } => Success::PlacedNear { tolerance_m: *tolerance_m },
                     SuccessDecl::InsideCount { objects, container } => Success::InsideCount {
                         objects: objects.iter().map(|o| o.get_ref().clone()).collect(),
                         container: container.get_ref().clone(),

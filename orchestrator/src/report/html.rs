@@ -229,6 +229,30 @@ pub fn render_html(report: &Report, svg: &str, run_dir: &Path) -> Result<String,
         let _ = writeln!(out, "</tbody>\n</table>");
     }
 
+    if report.tasks.iter().any(|t| !t.placement.is_empty()) {
+        let _ = writeln!(
+            out,
+            "<h2>Placement</h2>\n<table id=\"placement\">\n<thead><tr><th>task</th><th>step</th><th>variant</th><th>placed</th><th>mean (mm)</th><th>max (mm)</th><th>beyond tolerance</th></tr></thead>\n<tbody>"
+        );
+        for t in &report.tasks {
+            for p in &t.placement {
+                let _ = writeln!(
+                    out,
+                    "<tr><td>{}</td><td>{}</td><td>{}</td><td class=\"num\">{}</td><td class=\"num\">{:.0}</td><td class=\"num\">{:.0}</td><td class=\"num\">{} (&gt; {:.0} mm)</td></tr>",
+                    escape(&t.task),
+                    escape(&p.step),
+                    p.variant.as_str().to_uppercase(),
+                    p.placed,
+                    p.mean_error_m * 1e3,
+                    p.max_error_m * 1e3,
+                    p.misses,
+                    p.tolerance_m * 1e3
+                );
+            }
+        }
+        let _ = writeln!(out, "</tbody>\n</table>");
+    }
+
     let _ = writeln!(
         out,
         "<h2>Episodes</h2>\n<table id=\"episodes\">\n<thead><tr><th>episode</th><th>keyframes</th><th>steps</th><th>files</th></tr></thead>\n<tbody>"

@@ -95,6 +95,32 @@ pub fn render_markdown(report: &Report) -> String {
 
     out.push_str("\n## Failure causes\n\n");
     out.push_str(&causes_table(report));
+    if report.tasks.iter().any(|t| !t.placement.is_empty()) {
+        out.push_str("\n## Placement\n\n");
+        out.push_str(
+            "Where each step's placed object came to rest from its spot, and how many beyond the tolerance.\n\n",
+        );
+        out.push_str(&placement_table(report));
+    }
+    out
+}
+
+pub(super) fn placement_table(report: &Report) -> String {
+    let mut out =
+        header(&strings(&["Task", "Step", "Variant", "Placed", "Mean (mm)", "Max (mm)", "Beyond tolerance"]), 3);
+    for t in &report.tasks {
+        for p in &t.placement {
+            out.push_str(&row(&[
+                cell(&t.task),
+                cell(&p.step),
+                p.variant.as_str().to_uppercase(),
+                p.placed.to_string(),
+                format!("{:.0}", p.mean_error_m * 1e3),
+                format!("{:.0}", p.max_error_m * 1e3),
+                format!("{} (> {:.0} mm)", p.misses, p.tolerance_m * 1e3),
+            ]));
+        }
+    }
     out
 }
 

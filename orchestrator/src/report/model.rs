@@ -103,6 +103,27 @@ pub struct TaskReport {
     pub per_step: Vec<StepRate>,
     /// Failed steps per cause and variant.
     pub causes: VariantCauses,
+    /// Where placed objects came to rest, per step and variant (steps that put a known
+    /// object on a spot); absent when no step of the task did.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub placement: Vec<PlacementStats>,
+}
+
+/// How far one step's placed objects came to rest from their spots, over a variant's
+/// trials.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PlacementStats {
+    /// The step's id.
+    pub step: String,
+    pub variant: Variant,
+    /// Placements measured.
+    pub placed: u64,
+    pub mean_error_m: f64,
+    pub max_error_m: f64,
+    /// Placements farther than the scenario's tolerance from the spot.
+    pub misses: u64,
+    /// The tolerance (the largest of the step's, when they differ).
+    pub tolerance_m: f64,
 }
 
 /// Step completion of one (task, variant).

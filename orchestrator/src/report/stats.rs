@@ -129,12 +129,17 @@ struct Tally {
     /// step id -> (completed, scored).
     per_step: BTreeMap<String, (u64, u64)>,
     causes: BTreeMap<String, u64>,
+    /// step id -> the measured placements (error, tolerance).
+    placements: BTreeMap<String, Vec<(f64, f64)>>,
 }
 
 impl Tally {
     fn add(&mut self, e: &EpisodeLine) {
         self.trials += 1;
         for step in &e.steps {
+            if let Some(p) = step.placement {
+                self.placements.entry(step.id.clone()).or_default().push((p.error_m, p.tolerance_m));
+            }
             self.steps_total += 1;
             let entry = self.per_step.entry(step.id.clone()).or_default();
             entry.1 += 1;
@@ -155,6 +160,19 @@ impl Tally {
             steps_completed: self.steps_completed,
             step_completion: ratio(self.steps_completed, self.steps_total),
             ci95: wilson_ci95(self.steps_completed, self.steps_total),
+        })
+    }
+
+    fn placement(&self, step: &str, variant: Variant) -> Option<PlacementStats> {
+        let all = self.placements.get(step).filter(|v| !v.is_empty())?;
+        Some(PlacementStats {
+            step: step.to_owned(),
+            variant,
+            placed: all.len() as u64,
+            mean_error_m: all.iter().map(|(e, _)| e).sum::<f64>() / all.len() as f64,
+            max_error_m: all.iter().map(|(e, _)| *e).fold(0.0, f64::max),
+            misses: all.iter().filter(|(e, t)| e > t).count() as u64,
+            tolerance_m: all.iter().map(|(_, t)| *t).fold(0.0, f64::max),
         })
     }
 
@@ -199,6 +217,11 @@ fn task_report(name: &str, of_task: &[&EpisodeLine]) -> TaskReport {
         .iter()
         .map(|step| StepRate { id: step.clone(), id_rate: id.step_rate(step), ood_rate: ood.step_rate(step) })
         .collect();
+    let placement = step_ids
+        .iter()
+        .flat_map(|step| [id.placement(step, Variant::Id), ood.placement(step, Variant::Ood)])
+        .flatten()
+        .collect();
     TaskReport {
         task: name.to_string(),
         steps_per_trial,
@@ -207,6 +230,7 @@ fn task_report(name: &str, of_task: &[&EpisodeLine]) -> TaskReport {
         retention,
         per_step,
         causes: VariantCauses { id: id.causes, ood: ood.causes },
+        placement,
     }
 }
 

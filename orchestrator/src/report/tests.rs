@@ -24,6 +24,7 @@ fn ep(task: &str, variant: Variant, trial: u32, steps: &[Step]) -> EpisodeLine {
                 completed: *completed,
                 cause: *cause,
                 attempts: 1,
+                placement: None,
             })
             .collect(),
         sim_time_s: 12.5,
@@ -360,7 +361,8 @@ fn snapshot_side_by_side() {
         .filter(|e| e.task == "sort-bowls")
         .map(|e| EpisodeLine { planner: "molmo2".into(), ..e })
         .collect();
-    other_episodes[2].steps[1] = StepLine { id: "b".into(), completed: true, cause: None, attempts: 2 };
+    other_episodes[2].steps[1] =
+        StepLine { id: "b".into(), completed: true, cause: None, attempts: 2, placement: None };
     let mut clear = ep("clear-table", Variant::Id, 0, &[("p", true, OK), ("q", false, Some(StepCause::Unreachable))]);
     clear.planner = "molmo2".into();
     other_episodes.push(clear);
@@ -420,4 +422,33 @@ fn snapshot_side_by_side_svg() {
     let texts = svg_texts(&svg);
     assert!(texts.iter().any(|t| t == "run-scripted ID") && texts.iter().any(|t| t == "run-molmo2 OOD"), "{texts:?}");
     insta::assert_snapshot!("side_by_side_svg", svg);
+}
+
+#[test]
+fn placements_are_summarised_per_step_and_variant() {
+    use crate::episode::StepPlacement;
+    let mut lines = fixture();
+    // restore-layout's step x: 12 mm and 70 mm from the spot (tolerance 40 mm).
+    for (k, error_m) in [(6, 0.012), (7, 0.070)] {
+        lines[k].steps[0].placement = Some(StepPlacement { error_m, tolerance_m: 0.04 });
+    }
+    let report = build(&lines, &meta());
+    let t = report.tasks.iter().find(|t| t.task == "restore-layout").unwrap();
+    assert_eq!(t.placement.len(), 1);
+    let p = &t.placement[0];
+    assert_eq!((p.step.as_str(), p.variant, p.placed, p.misses), ("x", Variant::Id, 2, 1));
+    assert!(close(p.mean_error_m, 0.041, 1e-12) && close(p.max_error_m, 0.070, 1e-12));
+    assert!(report.tasks.iter().find(|t| t.task == "sort-bowls").unwrap().placement.is_empty());
+    let md = render_markdown(&report);
+    assert!(md.contains("## Placement"), "{md}");
+    assert!(md.contains("| restore-layout | x | ID | 2 | 41 | 70 | 1 (> 40 mm) |"), "{md}");
+    // Without placements the report is as before: no section, no key.
+    let plain = build(&fixture(), &meta());
+    assert!(!render_markdown(&plain).contains("Placement"));
+    assert!(!render_json(&plain).unwrap().contains("placement"));
+    // Lines round-trip with the placement; old lines without it still read.
+    let text = serde_json::to_string(&lines[6]).unwrap();
+    assert!(text.contains(r#""placement":{"error_m":0.012,"tolerance_m":0.04}"#), "{text}");
+    let back: EpisodeLine = serde_json::from_str(&text).unwrap();
+    assert_eq!(back, lines[6]);
 }
