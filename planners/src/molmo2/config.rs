@@ -35,9 +35,9 @@
 //! ` in image N`), `{instruction}` (the task's instruction), `{images}` (how many images the
 //! prompt has), `{one_of}` (for `any_remaining` with candidates: ` (one of: the yellow
 //! block, the orange cylinder, the purple block; no other object counts)`, else empty) and
-//! `{spot}` (for `free_spot`: the spot in image terms, `the free spot on the table in the
-//! upper left of image 2`, from its position and the camera; the query text and
-//! `{in_current}` when it does not project into the image). An unknown variable is an
+//! `{spot}` (for `free_spot`: the spot in image terms, `the free spot in the upper left
+//! part of the table in image 2`, from its position, the camera and the table the depth
+//! shows; the query text and `{in_current}` when it does not project into the image). An unknown variable is an
 //! error at load time naming the template.
 //!
 //! Why the defaults read so: a VLM reads a prompt literally. "An object on the table that

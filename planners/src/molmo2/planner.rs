@@ -150,11 +150,42 @@ fn one_of(query: &TargetQuery, objects: &[gam_core::planner_wire::ObjectDescript
     format!(" (one of: {}; no other object counts)", names.join(", "))
 }
 
+/// The table's extent in the image: the 2nd and 98th percentiles of the columns and rows
+/// of the pixels (every 4th in each direction) whose depth back-projects within 1 cm of
+/// the table plane (z = 0); `None` with fewer than 50 such pixels.
+fn table_extent_px(frame: &gam_core::wire::Frame) -> Option<[f64; 4]> {
+    let camera = frame.camera();
+    let (w, h) = (frame.depth.width_px, frame.depth.height_px);
+    let (mut cols, mut rows) = (Vec::new(), Vec::new());
+    for row in (0..h).step_by(4) {
+        for col in (0..w).step_by(4) {
+            let d = f64::from(frame.depth.get(col, row));
+            if d.is_finite() && d > 0.0 {
+                let p = PixelPoint::new(f64::from(col), f64::from(row));
+                if camera.backproject_base(p, d).z.abs() < 0.01 {
+                    cols.push(f64::from(col));
+                    rows.push(f64::from(row));
+                }
+            }
+        }
+    }
+    if cols.len() < 50 {
+        return None;
+    }
+    let pct = |v: &mut Vec<f64>, q: f64| {
+        v.sort_by(f64::total_cmp);
+        v[((v.len() - 1) as f64 * q).round() as usize]
+    };
+    Some([pct(&mut cols, 0.02), pct(&mut cols, 0.98), pct(&mut rows, 0.02), pct(&mut rows, 0.98)])
+}
+
 /// `{spot}`: a `free_spot` query's place in image terms, from its `position_m` on the
-/// table (z = 0) projected by the current frame's camera: a third of the image across
-/// (left, centre, right) and a half down (upper, lower), `the free spot on the table in
-/// the upper left of image 2` (`of the image` with one image). Empty when the query has
-/// no position or it falls outside the image.
+/// table (z = 0) projected by the current frame's camera, within the table as the image
+/// shows it (its extent by depth, [`table_extent_px`]): a third across (left, centre,
+/// right) and a half down (upper, lower), `the free spot in the upper left part of the
+/// table in image 2` (`in the image` with one image). Without table pixels the thirds and
+/// halves are the whole image's: `the free spot on the table in the upper left of image
+/// 2`. Empty when the query has no position or it falls outside the image.
 fn spot(query: &TargetQuery, frame: &gam_core::wire::Frame, current: usize, images: usize) -> String {
     let Some([x, y]) = query.position_m.filter(|_| query.form == QueryForm::FreeSpot) else {
         return String::new();
@@ -167,14 +198,20 @@ fn spot(query: &TargetQuery, frame: &gam_core::wire::Frame, current: usize, imag
     if depth_m <= 0.0 || !p.is_inside(camera.intrinsics.width_px, camera.intrinsics.height_px) {
         return String::new();
     }
-    let across = match (p.x_px + 0.5) / w {
+    let table = table_extent_px(frame);
+    let [x0, x1, y0, y1] = table.unwrap_or([-0.5, w - 0.5, -0.5, h - 0.5]);
+    let fraction = |v: f64, lo: f64, hi: f64| if hi > lo { (v - lo) / (hi - lo) } else { 0.5 };
+    let across = match fraction(p.x_px, x0, x1) {
         f if f < 1.0 / 3.0 => "left",
         f if f < 2.0 / 3.0 => "centre",
         _ => "right",
     };
-    let down = if (p.y_px + 0.5) / h < 0.5 { "upper" } else { "lower" };
+    let down = if fraction(p.y_px, y0, y1) < 0.5 { "upper" } else { "lower" };
     let image = if images > 1 { format!("image {current}") } else { "the image".to_owned() };
-    format!("the free spot on the table in the {down} {across} of {image}")
+    match table {
+        Some(_) => format!("the free spot in the {down} {across} part of the table in {image}"),
+        None => format!("the free spot on the table in the {down} {across} of {image}"),
+    }
 }
 
 /// Whether two frames are from the same camera and pose: same camera name and intrinsics,
@@ -698,15 +735,36 @@ mod tests {
                 T_base_camera: camera.T_base_camera,
             },
             rgb: Rgb8Image::filled(640, 480, 0),
-            depth: gam_core::DepthImage::filled(640, 480, 1.0),
+            depth: gam_core::DepthImage::filled(640, 480, f32::NAN),
             instance: None,
         };
-        let spot_at =
-            |x: f64, y: f64, images: usize| spot(&query(QueryForm::FreeSpot, &[], Some([x, y])), &frame, 2, images);
-        assert_eq!(spot_at(0.3, -0.3, 2), "the free spot on the table in the upper left of image 2");
-        assert_eq!(spot_at(0.3, 0.3, 1), "the free spot on the table in the upper right of the image");
-        assert_eq!(spot_at(0.3, 0.0, 1), "the free spot on the table in the upper centre of the image");
-        assert_eq!(spot_at(0.66, 0.34, 1), "the free spot on the table in the lower right of the image");
+        // Without table pixels: thirds and halves of the whole image.
+        let spot_in = |frame: &gam_core::wire::Frame, x: f64, y: f64, images: usize| {
+            spot(&query(QueryForm::FreeSpot, &[], Some([x, y])), frame, 2, images)
+        };
+        assert_eq!(spot_in(&frame, 0.3, -0.3, 2), "the free spot on the table in the upper left of image 2");
+        // With the table (x -0.25..1.0, y -0.7..0.7 at z = 0) in the depth: its parts.
+        let mut frame = frame;
+        let eye = camera.T_base_camera().translation.vector;
+        for row in 0..480u32 {
+            for col in 0..640u32 {
+                let p = PixelPoint::new(f64::from(col), f64::from(row));
+                let at_1m = camera.backproject_base(p, 1.0).coords;
+                let dz = at_1m.z - eye.z;
+                if dz < 0.0 {
+                    let depth = -eye.z / dz;
+                    let hit = eye + (at_1m - eye) * depth;
+                    if (-0.25..=1.0).contains(&hit.x) && (-0.7..=0.7).contains(&hit.y) {
+                        frame.depth.data[(row * 640 + col) as usize] = depth as f32;
+                    }
+                }
+            }
+        }
+        let spot_at = |x: f64, y: f64, images: usize| spot_in(&frame, x, y, images);
+        assert_eq!(spot_at(0.3, -0.3, 2), "the free spot in the upper left part of the table in image 2");
+        assert_eq!(spot_at(0.3, 0.3, 1), "the free spot in the upper right part of the table in the image");
+        assert_eq!(spot_at(0.3, 0.0, 1), "the free spot in the upper centre part of the table in the image");
+        assert_eq!(spot_at(0.66, 0.34, 1), "the free spot in the lower right part of the table in the image");
         // Behind the camera or off the image: no spot phrase (the template falls back).
         assert_eq!(spot_at(5.0, 0.0, 1), "");
         assert_eq!(spot(&query(QueryForm::Object, &[], Some([0.3, 0.0])), &frame, 1, 1), "");
