@@ -359,8 +359,12 @@ impl Evaluator for SimEvaluator {
             return Ok(None);
         };
         let now = world.truth(&[]).await?.objects;
-        Ok(gam_scenarios::meaning::placement_error_m(&target, &now)
-            .map(|error_m| crate::episode::StepPlacement { error_m, tolerance_m: target.tolerance_m }))
+        // To 0.1 mm: the line records a measurement, not the last bits of a float sum (two
+        // planners pointing a hair apart must give the same lines).
+        Ok(gam_scenarios::meaning::placement_error_m(&target, &now).map(|error_m| crate::episode::StepPlacement {
+            error_m: (error_m * 1e4).round() / 1e4,
+            tolerance_m: target.tolerance_m,
+        }))
     }
 
     async fn score(
