@@ -11,7 +11,10 @@
 - :mod:`gam_peer.tracker`: :class:`TrackerServer`, :class:`TrackerService` (gam's reinit
   and keep rules around a per-frame tracker) and :class:`TrackerClient`;
 - :mod:`gam_peer.grounder`: :class:`GrounderServer` and :class:`GrounderClient` (the
-  WildDet3D-style remote grounder).
+  WildDet3D-style remote grounder);
+- :mod:`gam_peer.pointing`: the Molmo2 / Molmo 1 pointing-answer parser;
+- :mod:`gam_peer.chat`: an OpenAI-compatible chat-completions client with retries, and
+  frames as image data URLs.
 """
 
 from .codec import PROTOCOL_VERSION

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import logging
+import socket
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -16,7 +17,7 @@ import zenoh
 
 from .errors import NotAliveError
 
-__all__ = ["DEFAULT_PORT", "DEFAULT_LISTEN", "SessionConfig", "open_session", "wait_alive", "loopback"]
+__all__ = ["DEFAULT_PORT", "DEFAULT_LISTEN", "SessionConfig", "open_session", "wait_alive", "loopback", "free_port"]
 
 log = logging.getLogger(__name__)
 
@@ -31,6 +32,14 @@ Mode = Literal["peer", "client", "router"]
 def loopback(port: int) -> str:
     """``tcp/127.0.0.1:<port>``."""
     return f"tcp/127.0.0.1:{port}"
+
+
+def free_port() -> int:
+    """A loopback TCP port that was free a moment ago (the OS picks it), for a component
+    to listen on."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
 
 
 @dataclass

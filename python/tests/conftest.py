@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -16,6 +15,8 @@ from pathlib import Path
 from typing import Optional
 
 import pytest
+
+from gam_peer.session import free_port, loopback
 
 TESTS = Path(__file__).resolve().parent
 REPO = TESTS.parent.parent
@@ -43,15 +44,7 @@ def require_gam() -> Path:
     return path
 
 
-def free_port() -> int:
-    """A loopback TCP port that was free a moment ago (the OS picks it)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def endpoint(port: int) -> str:
-    return f"tcp/127.0.0.1:{port}"
+endpoint = loopback
 
 
 class Proc:

@@ -8,24 +8,13 @@ import threading
 import numpy as np
 
 from gam_peer import messages as m
+from gam_peer import panda
 from gam_peer.errors import ErrorCode, ProtocolError
 from gam_peer.world import WorldServer
 
-READY = [0.0, -0.7853981633974483, 0.0, -2.356194490192345, 0.0, 1.5707963267948966, 0.7853981633974483]
-LIMITS = [
-    ("panda_joint1", -2.8973, 2.8973, 2.175),
-    ("panda_joint2", -1.7628, 1.7628, 2.175),
-    ("panda_joint3", -2.8973, 2.8973, 2.175),
-    ("panda_joint4", -3.0718, -0.0698, 2.175),
-    ("panda_joint5", -2.8973, 2.8973, 2.61),
-    ("panda_joint6", -0.0175, 3.7525, 2.61),
-    ("panda_joint7", -2.8973, 2.8973, 2.61),
-]
+READY = list(panda.READY_Q_RAD)
 INTRINSICS = m.Intrinsics(fx_px=20.0, fy_px=20.0, cx_px=7.5, cy_px=5.5, width_px=16, height_px=12)
-POSE = m.Pose(
-    translation_m=[1.35, 0.0, 0.75],
-    rotation_wxyz=[-0.29992315696504673, 0.640348420718065, 0.640348420718065, -0.29992315696504673],
-)
+POSE = panda.DEFAULT_T_BASE_CAMERA
 
 
 class FakeRobot(WorldServer):
@@ -44,14 +33,7 @@ class FakeRobot(WorldServer):
         self._lock = threading.Lock()
 
     def info(self) -> m.RobotInfo:
-        return m.RobotInfo(
-            robot="fake",
-            control_period_s=0.1,
-            cameras=[m.CameraInfo(name="front", intrinsics=INTRINSICS, T_base_camera=POSE)],
-            joints=[m.JointLimit(name=n, lower_rad=lo, upper_rad=hi, velocity_rad_s=v) for n, lo, hi, v in LIMITS],
-            gripper_max_width_m=0.08,
-            simulated=False,
-        )
+        return panda.robot_info("fake", intrinsics=INTRINSICS)
 
     def state(self) -> m.RobotState:
         return m.RobotState(seq=self.seq, stamp_s=self.stamp_s, q_rad=list(self.q), gripper_width_m=self.gripper)
