@@ -131,10 +131,10 @@ pub fn placement_target(trial: &Trial, step: &Step, start: &[ObjectTruth]) -> Op
     Some(PlacementTarget { object, xy_m, tolerance_m })
 }
 
-/// How far `target`'s object rests from its spot now (metres, in x, y); `None` when the
-/// object is held or not in the scene.
+/// How far `target`'s object is from its spot now (metres, in x, y), also when it is
+/// still held (never put down: a miss); `None` when it is not in the scene.
 pub fn placement_error_m(target: &PlacementTarget, now: &[ObjectTruth]) -> Option<f64> {
-    let o = find(now, Some(&target.object)).filter(|o| !o.held)?;
+    let o = find(now, Some(&target.object))?;
     let [x, y] = xy_of(o);
     Some((x - target.xy_m[0]).hypot(y - target.xy_m[1]))
 }
@@ -334,7 +334,9 @@ mod tests {
         now.pose.translation_m = [0.53, 0.14, 0.0];
         assert!((placement_error_m(&p, &[now.clone()]).unwrap() - 0.05).abs() < 1e-9);
         now.held = true;
-        assert_eq!(placement_error_m(&p, &[now]), None, "held: not placed");
+        assert!((placement_error_m(&p, std::slice::from_ref(&now)).unwrap() - 0.05).abs() < 1e-9, "held: measured");
+        now.id = "other".into();
+        assert_eq!(placement_error_m(&p, &[now]), None, "not in the scene");
         // sort_into_bowls: the destination is a bowl, not a spot.
         let t = builtin_trial("sort_into_bowls");
         assert_eq!(placement_target(&t, &t.steps[0], &[]), None);

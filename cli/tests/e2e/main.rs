@@ -12,6 +12,7 @@ mod eval_scale;
 mod mmdit_head;
 mod molmo2_eval;
 mod molmo2_http;
+mod molmo2_literal;
 mod operator_page;
 mod planner_over_zenoh;
 mod recording;
