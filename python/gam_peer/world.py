@@ -25,10 +25,12 @@ from .keys import DEFAULT_CAMERA, DEFAULT_NAMESPACE, KeySpace
 from .messages import (
     OPTIONAL_KEYS,
     ActionTarget,
+    CoverBlocks,
     EventRequest,
     ExecuteReply,
     ExecuteRequest,
     Frame,
+    MoveObjects,
     Predicate,
     ResetRequest,
     RobotInfo,
@@ -44,7 +46,15 @@ from .messages import (
 )
 from .session import wait_alive
 
-__all__ = ["WorldClient", "WorldServer", "check_chunk_limits", "DEFAULT_TIMEOUT_S", "INFO_TIMEOUT_S"]
+__all__ = [
+    "WorldClient",
+    "WorldServer",
+    "check_chunk_limits",
+    "event_duration_s",
+    "EVENT_S_PER_OBJECT",
+    "DEFAULT_TIMEOUT_S",
+    "INFO_TIMEOUT_S",
+]
 
 log = logging.getLogger(__name__)
 
@@ -170,6 +180,20 @@ class WorldClient:
             callback(value)
 
         return self.session.declare_subscriber(key, on_sample)
+
+
+#: Simulated seconds a person takes per object they put down in a scripted event (a cup
+#: over a block, an object moved); shuffling the blocks under cups takes as long again.
+EVENT_S_PER_OBJECT = 3.0
+
+
+def event_duration_s(event: SimEvent) -> float:
+    """How far a simulator's clock advances for ``event`` (PROTOCOL.md, EventRequest)."""
+    if isinstance(event, CoverBlocks):
+        return len(event.covers) * (2 if event.shuffle_blocks else 1) * EVENT_S_PER_OBJECT
+    if isinstance(event, MoveObjects):
+        return len(event.moves) * EVENT_S_PER_OBJECT
+    raise TypeError(f"not a scripted event: {type(event).__name__}")
 
 
 def check_chunk_limits(targets: Sequence[ActionTarget], current: RobotState, info: RobotInfo) -> None:
