@@ -88,6 +88,9 @@ enum PlannerCmd {
     /// Ask `molmo2=URL` one query about an image: print the raw answer and the parsed
     /// points, and write the image with the points drawn on it.
     Probe(commands::planner::ProbeArgs),
+    /// Check a served Molmo2 before an eval: its model list and probes of an embedded
+    /// scene with one and two images; each failure explained with its fix, non-zero exit.
+    Doctor(commands::planner::DoctorArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -164,6 +167,7 @@ fn main() -> Result<()> {
         Command::Run(args) => commands::eval::run(args),
         Command::Report(args) => commands::eval::report_cmd(args),
         Command::Planner { what: PlannerCmd::Probe(args) } => commands::planner::probe(args),
+        Command::Planner { what: PlannerCmd::Doctor(args) } => commands::planner::doctor(args),
         Command::Robot { what: RobotCmd::Check(args) } => commands::robot::check(args),
         Command::Scenario { what } => commands::eval::scenario(what),
     }

@@ -153,3 +153,99 @@ pub fn probe(args: ProbeArgs) -> Result<()> {
     }
     Ok(())
 }
+
+#[derive(Debug, clap::Args)]
+pub struct DoctorArgs {
+    /// The planner: `molmo2=URL` or `molmo2=FILE.toml`.
+    #[arg(long)]
+    pub planner: String,
+}
+
+/// Checks a served Molmo2 before an eval: its model list, a one-image probe and a
+/// two-image probe of an embedded scene (the first trial of restore_layout, whose red
+/// block a scripted event moves between the two images), each point judged against the
+/// scene's instance ids. Exits non-zero when a check fails, each failure explained with
+/// its fix.
+#[allow(clippy::print_stdout)]
+pub fn doctor(args: DoctorArgs) -> Result<()> {
+    use gam_planners::molmo2::doctor::{check_models, check_probe, Finding};
+    let Some(arg) = args.planner.strip_prefix("molmo2=") else {
+        bail!("`gam planner doctor` checks an HTTP pointing model: give --planner molmo2=URL or molmo2=FILE.toml, not `{}`", args.planner);
+    };
+    let mut config = Molmo2Planner::config_from_arg(Some(arg))?;
+    // One try per request: the doctor reports what the server does, it does not wait it out.
+    config.http.retries = 0;
+    let max_tokens = config.max_tokens;
+    let planner = Molmo2Planner::new(config)?;
+    let (trial, start, now, world) = super::bench::scenario_frames("restore_layout", gam_scenarios::Variant::Id)?;
+    let red = world
+        .objects()
+        .iter()
+        .find(|o| o.id == "red_block")
+        .map(|o| o.instance_id)
+        .context("the probe scene has no red_block")?;
+    let on = |frame: &gam_core::wire::Frame, p: gam_core::PixelPoint| {
+        frame.instance.as_ref().is_some_and(|inst| {
+            p.pixel(inst.width_px, inst.height_px).is_some_and(|(c, r)| {
+                // Within 3 px of a pixel of the block: a point on its edge counts.
+                (-3i64..=3).any(|dr| {
+                    (-3i64..=3).any(|dc| {
+                        let (c, r) = (i64::from(c) + dc, i64::from(r) + dr);
+                        c >= 0
+                            && r >= 0
+                            && c < i64::from(inst.width_px)
+                            && r < i64::from(inst.height_px)
+                            && inst.get(c as u32, r as u32) == red
+                    })
+                })
+            })
+        })
+    };
+    let query = TargetQuery {
+        role: "object".into(),
+        text: "the red block".into(),
+        form: QueryForm::Object,
+        referent: None,
+        candidates: Vec::new(),
+        position_m: None,
+    };
+    let current = PromptImage {
+        rgb: &now.rgb,
+        label: "current",
+        stamp_s: Some(now.header.stamp_s),
+        current: true,
+        same_view: true,
+    };
+    let earlier = PromptImage {
+        rgb: &start.rgb,
+        label: "start",
+        stamp_s: Some(start.header.stamp_s),
+        current: false,
+        same_view: true,
+    };
+    let findings: Vec<Finding> = super::runtime()?.block_on(async {
+        let models = check_models(&planner.list_models().await, &planner.config().model);
+        let one = planner.ask(&[current], &query, &trial.instruction).await;
+        let two = planner.ask(&[earlier, current], &query, &trial.instruction).await;
+        let on_now = |p| on(&now, p);
+        let on_start = |p| on(&start, p) && !on(&now, p);
+        vec![
+            models,
+            check_probe("one image", &one, max_tokens, &on_now, None),
+            check_probe("two images", &two, max_tokens, &on_now, Some(&on_start)),
+        ]
+    });
+    println!("gam planner doctor: {} at {}", planner.config().model, planner.config().endpoint());
+    for f in &findings {
+        println!("{} {}: {}", if f.ok { "ok  " } else { "FAIL" }, f.check, f.detail);
+        if let Some(fix) = &f.fix {
+            println!("     fix: {fix}");
+        }
+    }
+    let failed = findings.iter().filter(|f| !f.ok).count();
+    if failed > 0 {
+        bail!("{failed} of {} checks failed: the planner would fail in an eval", findings.len());
+    }
+    println!("all {} checks passed", findings.len());
+    Ok(())
+}

@@ -14,6 +14,7 @@ mod molmo2_eval;
 mod molmo2_http;
 mod molmo2_literal;
 mod operator_page;
+mod planner_doctor;
 mod planner_over_zenoh;
 mod recording;
 mod remote_grounder;

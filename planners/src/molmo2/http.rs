@@ -276,6 +276,25 @@ impl ChatClient {
         }
     }
 
+    /// `GET <base>/v1/models` beside the endpoint, once: the model ids the server serves.
+    pub async fn list_models(&self) -> Result<Vec<String>, ChatError> {
+        let url = match self.endpoint.strip_suffix("/chat/completions") {
+            Some(base) => format!("{base}/models"),
+            None => format!("{}/models", self.endpoint.trim_end_matches('/')),
+        };
+        let mut request = self.client.get(&url);
+        if let Some(ApiKey(k)) = &self.key {
+            request = request.bearer_auth(k);
+        }
+        let response = request.send().await.map_err(|e| self.transport_error(&e))?;
+        let status = response.status().as_u16();
+        let text = response.text().await.map_err(|e| self.transport_error(&e))?;
+        if !(200..300).contains(&status) {
+            return Err(ChatError::Status { status, body: self.redact(error_message(&text)) });
+        }
+        super::doctor::parse_models(&text).map_err(|message| ChatError::BadAnswer { message })
+    }
+
     /// Posts `body` (a chat-completions request) with the retry policy.
     pub async fn complete(&self, body: &serde_json::Value) -> CallOutcome {
         let mut attempts = Vec::new();

@@ -330,16 +330,27 @@ impl Molmo2Planner {
 
     /// Parses the text after `molmo2=`: a server URL (every default) or a TOML file.
     pub fn from_arg(arg: Option<&str>) -> Result<Self, PlannerError> {
+        let config = Self::config_from_arg(arg)?;
+        Self::new(config).map_err(|e| PlannerError::Failed { planner: "molmo2".into(), message: e.to_string() })
+    }
+
+    /// The configuration the text after `molmo2=` names: a server URL (every default) or
+    /// a TOML file.
+    pub fn config_from_arg(arg: Option<&str>) -> Result<Molmo2Config, PlannerError> {
         let fail = |message: String| PlannerError::Failed { planner: "molmo2".into(), message };
         let arg = arg.map(str::trim).filter(|a| !a.is_empty()).ok_or_else(|| {
             fail("give the server or a configuration: --planner molmo2=http://host:8000 or molmo2=FILE.toml".into())
         })?;
-        let config = if arg.starts_with("http://") || arg.starts_with("https://") {
-            Molmo2Config::for_url(arg)
+        if arg.starts_with("http://") || arg.starts_with("https://") {
+            Ok(Molmo2Config::for_url(arg))
         } else {
-            Molmo2Config::load(std::path::Path::new(arg)).map_err(|e| fail(e.to_string()))?
-        };
-        Self::new(config).map_err(|e| fail(e.to_string()))
+            Molmo2Config::load(std::path::Path::new(arg)).map_err(|e| fail(e.to_string()))
+        }
+    }
+
+    /// The model ids the server lists (`GET /v1/models`).
+    pub async fn list_models(&self) -> Result<Vec<String>, super::http::ChatError> {
+        self.client.list_models().await
     }
 
     pub fn config(&self) -> &Molmo2Config {

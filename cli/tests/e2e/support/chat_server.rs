@@ -71,6 +71,15 @@ pub enum Reply {
 
 type Handler = dyn Fn(&SeenRequest) -> Reply + Send + Sync;
 
+/// How `GET /v1/models` is answered.
+#[derive(Debug, Clone)]
+pub enum Models {
+    /// `200` with these model ids.
+    List(Vec<String>),
+    /// This status with an OpenAI-style error body.
+    Status(u16, String),
+}
+
 /// The running server; stops when dropped.
 pub struct ChatServer {
     url: String,
@@ -191,7 +200,16 @@ fn completion(request: tiny_http::Request, text: String, finish_reason: &str, mo
 impl ChatServer {
     /// Listens on a free loopback port; `handler` decides every reply. A request with
     /// problems (see [`SeenRequest::problems`]) is answered 400 without asking it.
+    /// `GET /v1/models` lists `allenai/Molmo2-8B`.
     pub fn start(handler: impl Fn(&SeenRequest) -> Reply + Send + Sync + 'static) -> std::io::Result<Self> {
+        Self::start_with_models(Models::List(vec!["allenai/Molmo2-8B".into()]), handler)
+    }
+
+    /// [`Self::start`] with `GET /v1/models` answered by `models` (not recorded).
+    pub fn start_with_models(
+        models: Models,
+        handler: impl Fn(&SeenRequest) -> Reply + Send + Sync + 'static,
+    ) -> std::io::Result<Self> {
         let server = tiny_http::Server::http("127.0.0.1:0").map_err(std::io::Error::other)?;
         let port = server.server_addr().to_ip().map(|a| a.port()).unwrap_or(0);
         let server = Arc::new(server);
@@ -211,6 +229,19 @@ impl ChatServer {
                     let mut body = String::new();
                     let _ = request.as_reader().read_to_string(&mut body);
                     let path = request.url().to_owned();
+                    if *request.method() == tiny_http::Method::Get && path.ends_with("/models") {
+                        let (status, body) = match &models {
+                            Models::List(ids) => (
+                                200,
+                                serde_json::json!({"object": "list", "data": ids.iter().map(|id| serde_json::json!({"id": id, "object": "model"})).collect::<Vec<_>>()}),
+                            ),
+                            Models::Status(status, message) => {
+                                (*status, serde_json::json!({"error": {"message": message, "code": status}}))
+                            }
+                        };
+                        let _ = request.respond(json_response(&body, status));
+                        continue;
+                    }
                     let method_ok = *request.method() == tiny_http::Method::Post;
                     let mut saw = inspect(n, &path, bearer, &body);
                     if !method_ok {
