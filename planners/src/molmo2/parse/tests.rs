@@ -437,8 +437,11 @@ proptest! {
         prefix in 0usize..4,
         images in images_strategy(),
     ) {
-        // 2k numbers after the prefix with 2k not a multiple of 3 are pairs.
-        prop_assume!((2 * pairs.len()) % 3 != 0);
+        // 2k numbers after the prefix with 2k not a multiple of 3 are pairs: k = 3j loses one.
+        let mut pairs = pairs;
+        if pairs.len() % 3 == 0 {
+            pairs.pop();
+        }
         let coords: Vec<String> = pairs.iter().map(|(x, y)| format!("{x:03} {y:03}")).collect();
         let text = format!("<points coords=\"{prefix} {}\">x</points>", coords.join(" "));
         let a = parse_answer(&text, &images);
