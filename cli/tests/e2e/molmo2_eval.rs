@@ -152,6 +152,16 @@ async fn eval_with_molmo2_over_http_records_the_transcripts() {
     assert_eq!(step["completed"], true, "the step completes on the second ask: {step}");
     let first = red[1];
     assert_eq!(first["step"], "red_block");
+    // The planner's latency, from the records: every request, the model calls, the ask again.
+    let latency: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("planner-latency.json")).unwrap()).unwrap();
+    let requests = entries.iter().filter(|e| e["entry"]["type"] == "planner_request").count() as u64;
+    assert_eq!(latency["requests"].as_u64(), Some(requests), "{latency}");
+    assert_eq!(latency["model_calls"].as_u64(), Some(seen.len() as u64), "{latency}");
+    assert_eq!(latency["asks_again"].as_u64(), Some(1), "{latency}");
+    assert!(latency["median_ms"].as_f64().unwrap() > 0.0 && latency["p90_ms"].as_f64() >= latency["median_ms"].as_f64());
+    let html = std::fs::read_to_string(out.join("report.html")).unwrap();
+    assert!(html.contains("<h2>Planner latency</h2>"), "the page shows it");
     assert!(first["latency_ms"].as_f64().unwrap() > 0.0);
     let x = &first["exchange"];
     assert!(x["answer"].as_str().unwrap().contains(" coords=\"1 1 "), "{}", x["answer"]);

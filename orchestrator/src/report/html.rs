@@ -164,7 +164,12 @@ fn episode_thumbs(dir: &Path) -> Vec<Thumb> {
 
 /// The page for `report`, whose episode records and recordings are under `run_dir`;
 /// `svg` is the chart (`report.svg`).
-pub fn render_html(report: &Report, svg: &str, run_dir: &Path) -> Result<String, ReportError> {
+pub fn render_html(
+    report: &Report,
+    svg: &str,
+    run_dir: &Path,
+    latency: Option<&super::latency::PlannerLatency>,
+) -> Result<String, ReportError> {
     let mut out = String::new();
     let _ = write!(
         out,
@@ -227,6 +232,21 @@ pub fn render_html(report: &Report, svg: &str, run_dir: &Path) -> Result<String,
             let _ = writeln!(out, "<td class=\"num\">{total}</td></tr>");
         }
         let _ = writeln!(out, "</tbody>\n</table>");
+    }
+
+    if let Some(l) = latency {
+        let _ = writeln!(
+            out,
+            "<h2>Planner latency</h2>\n<table id=\"latency\">\n<thead><tr><th>planner</th><th>requests</th><th>per step</th><th>median (ms)</th><th>p90 (ms)</th><th>max (ms)</th><th>model calls</th><th>asks again</th></tr></thead>\n<tbody>\n<tr><td>{}</td><td class=\"num\">{}</td><td class=\"num\">{:.2}</td><td class=\"num\">{:.1}</td><td class=\"num\">{:.1}</td><td class=\"num\">{:.1}</td><td class=\"num\">{}</td><td class=\"num\">{}</td></tr>\n</tbody>\n</table>",
+            escape(&l.planner),
+            l.requests,
+            l.requests_per_step,
+            l.median_ms,
+            l.p90_ms,
+            l.max_ms,
+            l.model_calls,
+            l.asks_again
+        );
     }
 
     if report.tasks.iter().any(|t| !t.placement.is_empty()) {

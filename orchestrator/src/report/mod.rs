@@ -12,7 +12,9 @@
 //!
 //! Files: [`model`] (the types), [`read`], [`stats`] (aggregation), one file per output
 //! ([`markdown`], [`csv`], [`chart`] for `report.svg`, [`html`] for `report.html`),
-//! [`side_by_side`] and [`compare`]; this file writes them all. Each depends only on `model` and on
+//! [`side_by_side`] and [`compare`]; [`latency`], the planner's latency from the episode
+//! records (`planner-latency.json` and the page; never in the deterministic files); this
+//! file writes them all. Each depends only on `model` and on
 //! the files below it, never on this one.
 
 use std::path::Path;
@@ -21,6 +23,7 @@ pub mod chart;
 pub mod compare;
 pub mod csv;
 pub mod html;
+pub mod latency;
 pub mod markdown;
 pub mod model;
 pub mod read;
@@ -41,7 +44,19 @@ pub use stats::{build, build_with_task_order, wilson_ci95};
 pub fn write_all(report: &Report, dir: &Path) -> Result<(), ReportError> {
     std::fs::create_dir_all(dir).map_err(|source| ReportError::Io { path: dir.to_path_buf(), source })?;
     let svg = chart::render_svg(&[(String::new(), report)])?;
-    let html = html::render_html(report, &svg, dir)?;
+    let latency = latency::planner_latency(report, dir);
+    let html = html::render_html(report, &svg, dir, latency.as_ref())?;
+    let latency_path = dir.join(latency::LATENCY_FILE);
+    match &latency {
+        Some(l) => {
+            let text =
+                serde_json::to_string_pretty(l).map_err(|e| ReportError::Serialize { message: e.to_string() })? + "\n";
+            std::fs::write(&latency_path, text).map_err(|source| ReportError::Io { path: latency_path, source })?;
+        }
+        None => {
+            let _ = std::fs::remove_file(&latency_path);
+        }
+    }
     let files = [
         ("report.json", render_json(report)?),
         ("report.md", render_markdown(report)),

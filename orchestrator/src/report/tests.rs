@@ -401,7 +401,7 @@ fn snapshot_report_svg() {
 fn snapshot_report_html() {
     let report = build(&fixture(), &meta());
     let svg = super::chart::render_svg(&[(String::new(), &report)]).unwrap();
-    let html = super::html::render_html(&report, &svg, Path::new("/nonexistent-run-dir")).unwrap();
+    let html = super::html::render_html(&report, &svg, Path::new("/nonexistent-run-dir"), None).unwrap();
     assert_eq!(html.matches("<tr class=\"task\">").count(), report.tasks.len());
     assert_eq!(html.matches("<tr class=\"episode\"").count(), report.episodes.len());
     // The chart is inline; it is already held by the SVG snapshot.
