@@ -159,7 +159,9 @@ async fn eval_with_molmo2_over_http_records_the_transcripts() {
     assert_eq!(latency["requests"].as_u64(), Some(requests), "{latency}");
     assert_eq!(latency["model_calls"].as_u64(), Some(seen.len() as u64), "{latency}");
     assert_eq!(latency["asks_again"].as_u64(), Some(1), "{latency}");
-    assert!(latency["median_ms"].as_f64().unwrap() > 0.0 && latency["p90_ms"].as_f64() >= latency["median_ms"].as_f64());
+    assert!(
+        latency["median_ms"].as_f64().unwrap() > 0.0 && latency["p90_ms"].as_f64() >= latency["median_ms"].as_f64()
+    );
     let html = std::fs::read_to_string(out.join("report.html")).unwrap();
     assert!(html.contains("<h2>Planner latency</h2>"), "the page shows it");
     assert!(first["latency_ms"].as_f64().unwrap() > 0.0);
