@@ -5,12 +5,10 @@
 //! authentication, the context length, answers cut at `max_tokens`, a model that needs
 //! remote code, and captions the model does not tie to their images.
 
-use gam_core::PixelPoint;
-use serde::Deserialize;
-
 use super::http::ChatError;
 use super::parse::DropReason;
 use super::planner::{Exchange, ExchangeOutcome};
+use gam_core::PixelPoint;
 
 /// One check's outcome.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -32,23 +30,6 @@ impl Finding {
     pub fn failed(check: &str, detail: String, fix: Option<String>) -> Self {
         Self { check: check.to_owned(), ok: false, detail, fix }
     }
-}
-
-#[derive(Deserialize)]
-struct ModelList {
-    data: Vec<ModelEntry>,
-}
-
-#[derive(Deserialize)]
-struct ModelEntry {
-    id: String,
-}
-
-/// Reads an OpenAI `GET /v1/models` body: the model ids.
-pub fn parse_models(body: &str) -> Result<Vec<String>, String> {
-    serde_json::from_str::<ModelList>(body)
-        .map(|l| l.data.into_iter().map(|m| m.id).collect())
-        .map_err(|e| format!("not a model list ({e})"))
 }
 
 /// The check of the server's model list against the configured `model`.
@@ -179,6 +160,7 @@ pub fn check_probe(
 mod tests {
     #![allow(clippy::unwrap_used)]
 
+    use super::super::http::parse_models;
     use super::*;
 
     #[test]

@@ -180,6 +180,23 @@ fn parse_completion(body: &str) -> Result<Completion, ChatError> {
     Ok(Completion { text, finish_reason: choice.finish_reason, usage: r.usage, model: r.model })
 }
 
+#[derive(Deserialize)]
+struct ModelList {
+    data: Vec<ModelEntry>,
+}
+
+#[derive(Deserialize)]
+struct ModelEntry {
+    id: String,
+}
+
+/// Reads an OpenAI `GET /v1/models` body: the model ids.
+pub fn parse_models(body: &str) -> Result<Vec<String>, String> {
+    serde_json::from_str::<ModelList>(body)
+        .map(|l| l.data.into_iter().map(|m| m.id).collect())
+        .map_err(|e| format!("not a model list ({e})"))
+}
+
 impl ChatClient {
     pub fn new(endpoint: &str, http: &HttpConfig, key: Option<ApiKey>) -> Result<Self, String> {
         let mut builder = reqwest::Client::builder()
@@ -292,7 +309,7 @@ impl ChatClient {
         if !(200..300).contains(&status) {
             return Err(ChatError::Status { status, body: self.redact(error_message(&text)) });
         }
-        super::doctor::parse_models(&text).map_err(|message| ChatError::BadAnswer { message })
+        parse_models(&text).map_err(|message| ChatError::BadAnswer { message })
     }
 
     /// Posts `body` (a chat-completions request) with the retry policy.
