@@ -623,7 +623,9 @@ def test_bad_options_are_named() -> None:
         vlm_planner.VlmConfig.from_options({"url": "http://h", "map_context_points": "yes"})
     assert not vlm_planner.VlmConfig.from_options({"url": "http://h", "map_context_points": "false"}).map_context_points
     example = vlm_planner.VlmConfig.from_options({"config": str(REPO / "planners" / "molmo2.example.toml")})
-    assert example == vlm_planner.VlmConfig(url="http://127.0.0.1:8000"), "the example file holds the defaults"
+    # Every key but `url` (which the example must give) at its default.
+    assert example.url.startswith("http://")
+    assert example == vlm_planner.VlmConfig(url=example.url), "the example file holds the defaults"
     assert example.map_context_points is True and "{one_of}" in example.prompts["any_remaining"]
 
 

@@ -10,13 +10,11 @@
 
 use std::path::Path;
 use std::process::Command;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use crate::support::chat_server::{ChatServer, Reply, SeenRequest};
-use crate::support::{gam_bin, spawn_skill, spawn_world};
-use gam_bus as bus;
+use crate::support::gam_bin;
 use gam_bus::world::WorldClient;
-use gam_core::keys::KeySpace;
 use gam_core::PixelPoint;
 use gam_planners::molmo2::{format_points, GroupSeparator, ImagePoints};
 
@@ -62,12 +60,8 @@ fn scenario(name: &str) -> String {
 #[tokio::test(flavor = "multi_thread")]
 async fn eval_with_molmo2_over_http_records_the_transcripts() {
     let ns = "test/molmo2-e2e";
-    let keys = KeySpace::new(ns).unwrap();
-    let (_world, wport) = spawn_world(ns);
-    let (_skill, sport) = spawn_skill(ns, wport, &[]);
-    let session = crate::support::connect_to_ports(&[wport, sport]).await;
-    bus::wait_alive(&session, &keys.alive("world"), Duration::from_secs(90)).await.unwrap();
-    let world = WorldClient::new(session.clone(), keys.clone(), "front");
+    let (_world, _skill, ports, world) = crate::support::world_and_skill(ns).await;
+    let [wport, sport] = ports;
     let rt = tokio::runtime::Handle::current();
     // The first ask for the red block gets a garbled answer: the planner asks again.
     let garbled = std::sync::atomic::AtomicBool::new(false);

@@ -19,13 +19,10 @@
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
-use std::time::Duration;
 
 use crate::support::chat_server::{ChatServer, Reply, SeenRequest};
-use crate::support::{gam_bin, spawn_skill, spawn_world};
-use gam_bus as bus;
+use crate::support::gam_bin;
 use gam_bus::world::WorldClient;
-use gam_core::keys::KeySpace;
 use gam_core::wire::{Frame, ObjectTruth};
 use gam_core::PixelPoint;
 use gam_planners::molmo2::{format_points, GroupSeparator, ImagePoints};
@@ -198,12 +195,8 @@ fn mean_placement_m(dir: &Path) -> f64 {
 async fn the_new_prompts_beat_the_old_ones_with_a_literal_reader() {
     let trials: u32 = std::env::var("GAM_LITERAL_TRIALS").ok().and_then(|s| s.parse().ok()).unwrap_or(4);
     let ns = "test/molmo2-literal";
-    let keys = KeySpace::new(ns).unwrap();
-    let (_world, wport) = spawn_world(ns);
-    let (_skill, sport) = spawn_skill(ns, wport, &[]);
-    let session = crate::support::connect_to_ports(&[wport, sport]).await;
-    bus::wait_alive(&session, &keys.alive("world"), Duration::from_secs(90)).await.unwrap();
-    let world = WorldClient::new(session.clone(), keys.clone(), "front");
+    let (_world, _skill, ports, world) = crate::support::world_and_skill(ns).await;
+    let [wport, sport] = ports;
     let rt = tokio::runtime::Handle::current();
     let server = ChatServer::start(move |r| answer(&world, &rt, r)).unwrap();
 

@@ -138,6 +138,19 @@ pub async fn connect_to_ports(ports: &[u16]) -> zenoh::Session {
     }
 }
 
+/// A `gam serve world` and a `gam serve skill` for `namespace` as processes, and a world
+/// client on a session to both once the world is alive: (world, skill, their ports, client).
+pub async fn world_and_skill(namespace: &str) -> (ChildGuard, ChildGuard, [u16; 2], gam_bus::world::WorldClient) {
+    let keys = KeySpace::new(namespace).unwrap_or_else(|e| panic!("namespace {namespace}: {e}"));
+    let (world, wport) = spawn_world(namespace);
+    let (skill, sport) = spawn_skill(namespace, wport, &[]);
+    let session = connect_to_ports(&[wport, sport]).await;
+    if let Err(e) = bus::wait_alive(&session, &keys.alive("world"), Duration::from_secs(90)).await {
+        panic!("the world of {namespace} did not come up: {e}");
+    }
+    (world, skill, [wport, sport], gam_bus::world::WorldClient::new(session, keys, "front"))
+}
+
 /// The pixel where a base-frame point projects in a frame.
 pub fn project(frame: &gam_core::wire::Frame, p: [f64; 3]) -> gam_core::PixelPoint {
     let cam = frame.camera();
