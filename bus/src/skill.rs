@@ -6,8 +6,8 @@
 //! A goal travels one of two ways, with the same messages: as a query on
 //! `<ns>/skill/<name>/goal` answered by several replies (the form any zenoh peer can
 //! call), or as a put on `<ns>/skill/<name>/goals/<client>` answered by puts on
-//! `<ns>/skill/<name>/replies/<client>` (the fast form: a zenoh put and its subscriber
-//! cost about half a query's round trip). The server serves both; the client uses the
+//! `<ns>/skill/<name>/replies/<client>` (the fast form: about two thirds of a query's
+//! round trip). The server serves both; the client uses the
 //! put form whenever the skill subscribes to it, the query form otherwise.
 
 use std::collections::HashMap;
@@ -41,8 +41,56 @@ pub struct GoalContext {
 /// hop between the skill and the wire), or into a channel.
 #[derive(Debug, Clone)]
 enum FeedbackSink {
-    Reply(Responder),
+    Reply(Arc<Replier>),
     Channel(mpsc::UnboundedSender<SkillFeedback>),
+}
+
+/// A running goal's replies: `accepted` goes out once, before anything else, at the
+/// first of: the skill's first feedback, its result, or its first wait. A skill that
+/// answers at once thus sends `accepted` and its first feedback back to back, and the
+/// client reads both on one wake-up.
+#[derive(Debug)]
+struct Replier {
+    to: Responder,
+    goal_id: String,
+    /// Whether `accepted` went out; held while it is being sent, so that no other reply
+    /// can overtake it.
+    accepted: Mutex<bool>,
+}
+
+impl Replier {
+    /// Sends `accepted` if it has not gone out yet: `express` when nothing follows it at
+    /// once, else batched with the reply that follows.
+    fn accept(&self, express: bool) {
+        let Ok(mut sent) = self.accepted.lock() else { return };
+        if !*sent {
+            self.to.send(&SkillReply::Accepted { v: PROTOCOL_VERSION, goal_id: self.goal_id.clone() }, express);
+            *sent = true;
+        }
+    }
+
+    fn reply(&self, reply: &SkillReply) {
+        self.accept(false);
+        self.to.reply(reply);
+    }
+}
+
+/// Polls a skill's run and sends `accepted` the first time the run waits.
+struct AcceptOnWait<F> {
+    run: Pin<Box<F>>,
+    replier: Arc<Replier>,
+}
+
+impl<F: Future> Future for AcceptOnWait<F> {
+    type Output = F::Output;
+
+    fn poll(mut self: Pin<&mut Self>, cx: &mut std::task::Context<'_>) -> Poll<Self::Output> {
+        let polled = self.run.as_mut().poll(cx);
+        if polled.is_pending() {
+            self.replier.accept(true);
+        }
+        polled
+    }
 }
 
 /// Where a goal's replies go: its query (the query form), or puts on the client's reply
@@ -56,12 +104,18 @@ enum Responder {
 impl Responder {
     /// Sends one reply, at once (express: not held back for batching).
     fn reply(&self, reply: &SkillReply) -> bool {
+        self.send(reply, true)
+    }
+
+    /// Sends one reply; one that is not `express` may share a batch (one write) with the
+    /// express reply that follows it at once.
+    fn send(&self, reply: &SkillReply, express: bool) -> bool {
         let bytes = codec::encode_json(reply);
         match self {
-            Responder::Query(query) => query.reply(query.key_expr().clone(), bytes).express(true).wait().is_ok(),
+            Responder::Query(query) => query.reply(query.key_expr().clone(), bytes).express(express).wait().is_ok(),
             Responder::Put { session, key } => session
                 .put(key.as_str(), bytes)
-                .express(true)
+                .express(express)
                 .congestion_control(CongestionControl::Block)
                 .wait()
                 .is_ok(),
@@ -96,15 +150,15 @@ impl GoalContext {
     }
 
     /// A context whose feedback goes to the goal's client, and its cancel switch.
-    fn replying_to(responder: Responder) -> (Self, watch::Sender<bool>) {
+    fn replying_to(replier: Arc<Replier>) -> (Self, watch::Sender<bool>) {
         let (ctx, crx) = watch::channel(false);
-        (Self { feedback: FeedbackSink::Reply(responder), cancel: crx }, ctx)
+        (Self { feedback: FeedbackSink::Reply(replier), cancel: crx }, ctx)
     }
 
     pub fn send_feedback(&self, feedback: SkillFeedback) {
         match &self.feedback {
-            FeedbackSink::Reply(responder) => {
-                responder.reply(&SkillReply::Feedback { v: PROTOCOL_VERSION, feedback });
+            FeedbackSink::Reply(replier) => {
+                replier.reply(&SkillReply::Feedback { v: PROTOCOL_VERSION, feedback });
             }
             FeedbackSink::Channel(tx) => {
                 let _ = tx.send(feedback);
@@ -118,6 +172,10 @@ impl GoalContext {
 }
 
 /// A skill a [`SkillServer`] can host.
+///
+/// The server first polls `validate` and `run` on the session's receive thread, up to
+/// their first wait, and the runtime runs the rest: work that takes long should come
+/// after an await (a world call, `tokio::task::yield_now`), not before it.
 #[async_trait]
 pub trait Skill: Send + Sync {
     /// Checks a goal before it is accepted; an error becomes the goal's error reply.
@@ -223,7 +281,7 @@ impl SkillServer {
             .declare_queryable(keys.skill_goal(name))
             .callback(move |query| {
                 let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
-                handle2.spawn(serve_goal(bytes, Responder::Query(query), skill2.clone(), r2.clone()));
+                start_here(&handle2, serve_goal(bytes, Responder::Query(query), skill2.clone(), r2.clone()));
             })
             .await
             .map_err(zerr)?;
@@ -235,7 +293,7 @@ impl SkillServer {
                 let client = sample.key_expr().as_str().rsplit('/').next().unwrap_or_default();
                 let responder = Responder::Put { session: s2.clone(), key: keys2.skill_replies(&name2, client) };
                 let bytes = sample.payload().to_bytes().into_owned();
-                handle.spawn(serve_goal(bytes, responder, skill.clone(), r2.clone()));
+                start_here(&handle, serve_goal(bytes, responder, skill.clone(), r2.clone()));
             })
             .await
             .map_err(zerr)?;
@@ -261,6 +319,30 @@ impl SkillServer {
     }
 }
 
+/// Starts a goal's task on the calling thread (the session's receive callback): it runs
+/// there until its first await that is not ready (decoding, validation, `accepted`, and
+/// the skill's run up to its first wait), and the runtime runs the rest. A goal that
+/// needs no wait (the echo of `gam bench skill-rtt`, a refusal) is answered without a
+/// thread wake-up. Written here because tokio has no eager spawn: `spawn` always hands
+/// the first poll to a worker.
+fn start_here(handle: &tokio::runtime::Handle, task: impl Future<Output = ()> + Send + 'static) {
+    // Timers and other runtime resources polled here belong to `handle`'s runtime.
+    let _runtime = handle.enter();
+    let mut task = Box::pin(task);
+    // A resource that is not ready keeps this no-op waker only until the runtime's first
+    // poll of the spawned task, which registers the task's own waker (every future must
+    // tolerate being polled again with another waker).
+    let mut cx = std::task::Context::from_waker(std::task::Waker::noop());
+    match std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| task.as_mut().poll(&mut cx))) {
+        Ok(Poll::Ready(())) => {}
+        Ok(Poll::Pending) => {
+            handle.spawn(task);
+        }
+        // `serve_goal` guards the skill's code; a panic here is a bug in this file.
+        Err(_) => tracing::error!("a goal's task panicked before its first wait; the goal got no reply"),
+    }
+}
+
 async fn serve_goal(bytes: Vec<u8>, to: Responder, skill: Arc<dyn Skill>, running: Arc<Mutex<Option<Running>>>) {
     let goal: SkillGoal = match codec::decode_json(&bytes) {
         Ok(g) => g,
@@ -277,8 +359,13 @@ async fn serve_goal(bytes: Vec<u8>, to: Responder, skill: Arc<dyn Skill>, runnin
     if let Err(e) = validate_common(&goal) {
         return to.refuse(&id, &e);
     }
-    if let Err(e) = skill.validate(&goal).await {
-        return to.refuse(&id, &e);
+    match CatchUnwind(Box::pin(skill.validate(&goal))).await {
+        Ok(Ok(())) => {}
+        Ok(Err(e)) => return to.refuse(&id, &e),
+        Err(e) => {
+            let e = ErrorReply::new(ErrorCode::Internal, format!("the skill's validation failed: {e}"), None);
+            return to.refuse(&id, &e);
+        }
     }
     // One goal at a time: refuse, or preempt the running one and wait for it to end.
     let previous = {
@@ -310,24 +397,25 @@ async fn serve_goal(bytes: Vec<u8>, to: Responder, skill: Arc<dyn Skill>, runnin
             }
         }
     }
-    let (ctx, cancel_tx) = GoalContext::replying_to(to.clone());
+    let goal_id = goal.goal_id.clone();
+    let replier = Arc::new(Replier { to, goal_id: goal_id.clone(), accepted: Mutex::new(false) });
+    let (ctx, cancel_tx) = GoalContext::replying_to(replier.clone());
     let (done_tx, done_rx) = watch::channel(false);
     {
         let Ok(mut guard) = running.lock() else { return };
         if guard.as_ref().is_some_and(|r| !*r.done.borrow()) {
             // Another goal got in while this one waited.
-            return to.refuse(&id, &ErrorReply::new(ErrorCode::Busy, "another goal started first", None));
+            return replier.to.refuse(&id, &ErrorReply::new(ErrorCode::Busy, "another goal started first", None));
         }
         *guard = Some(Running { goal_id: goal.goal_id.clone(), cancel: cancel_tx, done: done_rx });
     }
-    let goal_id = goal.goal_id.clone();
-    to.reply(&SkillReply::Accepted { v: PROTOCOL_VERSION, goal_id: goal_id.clone() });
     let started = Instant::now();
     // Feedback goes out from this task as the skill sends it (the context replies to the
     // client); the result follows once the run, and with it the context, has ended. The
     // run stays in this task (no hand-over to another: one thread wake-up less before
     // the first feedback), a panic in it still ends the goal with a result.
-    let result = CatchUnwind(Box::pin(skill.run(goal, ctx))).await;
+    let run = AcceptOnWait { run: Box::pin(skill.run(goal, ctx)), replier: replier.clone() };
+    let result = CatchUnwind(Box::pin(run)).await;
     let result = result.unwrap_or_else(|e| {
         SkillResult::failed(
             &goal_id,
@@ -341,9 +429,9 @@ async fn serve_goal(bytes: Vec<u8>, to: Responder, skill: Arc<dyn Skill>, runnin
     // Free the server before the result goes out: a client may send its next goal the
     // moment it reads the result.
     let _ = done_tx.send(true);
-    to.reply(&SkillReply::Result { v: PROTOCOL_VERSION, result });
-    // Dropping the last handle on a query closes it.
-    drop(to);
+    replier.reply(&SkillReply::Result { v: PROTOCOL_VERSION, result });
+    // Dropping the last handle on a query closes it (a context the skill kept holds one).
+    drop(replier);
 }
 
 /// Polls a future in the calling task, turning a panic inside it into an error with the

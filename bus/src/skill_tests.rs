@@ -231,3 +231,58 @@ async fn a_skill_that_only_answers_queries_gets_goals_by_query() {
         vec![GoalEvent::Feedback(feedback("q1", 0)), GoalEvent::Result(SkillResult::succeeded("q1", 1, 0.1))]
     );
 }
+
+/// Waits for the test to open its gate before the first feedback; panics in validation
+/// when asked to.
+struct Gated {
+    gate: Arc<tokio::sync::Notify>,
+}
+
+#[async_trait]
+impl Skill for Gated {
+    async fn validate(&self, goal: &SkillGoal) -> Result<(), ErrorReply> {
+        if goal.operation == "panic in validate" {
+            panic!("validate boom");
+        }
+        Ok(())
+    }
+
+    async fn run(&self, goal: SkillGoal, ctx: GoalContext) -> SkillResult {
+        self.gate.notified().await;
+        ctx.send_feedback(feedback(&goal.goal_id, 0));
+        SkillResult::succeeded(&goal.goal_id, 1, 0.1)
+    }
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn accepted_goes_out_when_the_skill_first_waits_and_a_panicking_validation_is_refused() {
+    let (server, client_session) = sessions().await;
+    let keys = KeySpace::new("test/gated").unwrap();
+    let gate = Arc::new(tokio::sync::Notify::new());
+    let _server = SkillServer::start(&server, &keys, "gated", Arc::new(Gated { gate: gate.clone() })).await.unwrap();
+    let client = SkillClient::new(client_session.clone(), keys.clone(), "gated");
+    client.wait_alive(Duration::from_secs(10)).await.unwrap();
+    for (form, client) in [("put", client.clone()), ("query", client.clone().query_form_only())] {
+        // The skill waits on the gate before anything else: `send` returns on `accepted`
+        // alone (it would wait for ever if `accepted` rode only with the first feedback).
+        let mut handle = tokio::time::timeout(Duration::from_secs(10), client.send(&goal(form)))
+            .await
+            .unwrap_or_else(|_| panic!("{form} form: no `accepted` while the skill waits"))
+            .unwrap();
+        gate.notify_one();
+        assert_eq!(handle.next().await.unwrap(), GoalEvent::Feedback(feedback(form, 0)), "{form} form");
+        assert_eq!(handle.next().await.unwrap(), GoalEvent::Result(SkillResult::succeeded(form, 1, 0.1)));
+    }
+    let mut g = goal("v");
+    g.operation = "panic in validate".into();
+    match client.send(&g).await {
+        Err(SkillError::Refused(e)) => {
+            assert_eq!(e.error.code, ErrorCode::Internal);
+            assert!(e.error.message.contains("panicked: validate boom"), "{}", e.error.message);
+        }
+        other => panic!("expected a refusal, got {other:?}"),
+    }
+    // Still serving.
+    gate.notify_one();
+    assert_eq!(client.run(&goal("after"), |_| {}).await.unwrap().outcome, Outcome::Succeeded);
+}

@@ -140,9 +140,30 @@ pub fn decode_json<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, CodecError> {
         check_version(&value)?;
         return from_value(value);
     }
+    // The common case, a well-formed message of a supported version, straight into its
+    // type; anything else takes the path below, which names what is wrong.
+    if let Some(msg) = decode_well_formed(bytes) {
+        return Ok(msg);
+    }
     let value: serde_json::Value = serde_json::from_slice(bytes).map_err(|e| CodecError::NotJson(e.to_string()))?;
     check_version(&value)?;
     from_value(value)
+}
+
+/// `bytes` decoded without the intermediate `serde_json::Value` (two scans, no tree),
+/// when it carries a supported `v` and matches `T`; `None` otherwise. It decodes what
+/// the tree would (the same number parsing), and refuses what the tree might read
+/// differently (a repeated key), which then goes the careful way.
+fn decode_well_formed<T: DeserializeOwned>(bytes: &[u8]) -> Option<T> {
+    #[derive(Deserialize)]
+    struct Version {
+        v: Option<u64>,
+    }
+    let v = serde_json::from_slice::<Version>(bytes).ok()?.v?;
+    if !(u64::from(MIN_PROTOCOL_VERSION)..=u64::from(PROTOCOL_VERSION)).contains(&v) {
+        return None;
+    }
+    serde_json::from_slice(bytes).ok()
 }
 
 /// Encodes a control header and bulk arrays into one framed message.
@@ -321,6 +342,32 @@ mod tests {
         assert!(matches!(err, CodecError::UnsupportedVersion { got: 7, .. }), "{err}");
         assert!(matches!(decode_json::<Msg>(br#"{"name":"a"}"#), Err(CodecError::MissingVersion)));
         assert!(matches!(decode_json::<Msg>(b"nope"), Err(CodecError::NotJson(_))));
+    }
+
+    #[test]
+    fn the_direct_decode_reads_what_the_tree_reads() {
+        let slow = |b: &[u8]| -> Msg {
+            let value: serde_json::Value = serde_json::from_slice(b).unwrap();
+            from_value(value).unwrap()
+        };
+        for raw in [
+            r#"{"v":1,"name":"a","items":[{"q_rad":[0.1,-2.5e-3]}]}"#,
+            r#"{"v":2,"extra":{"nested":[1,2]},"name":"b","items":[{"q_rad":[1,2]}]}"#,
+            r#"{"name":"c","items":[{"q_rad":[0.30000000000000004,1.7976931348623157e308]}],"v":2}"#,
+        ] {
+            let direct = decode_well_formed::<Msg>(raw.as_bytes()).expect(raw);
+            assert_eq!(direct, slow(raw.as_bytes()), "{raw}");
+            for (a, b) in direct.items[0].q_rad.iter().zip(slow(raw.as_bytes()).items[0].q_rad) {
+                assert_eq!(a.to_bits(), b.to_bits(), "{raw}");
+            }
+        }
+        // A repeated key: the direct decode declines; the tree keeps the last value.
+        let raw = br#"{"v":2,"name":"first","name":"last","items":[]}"#;
+        assert!(decode_well_formed::<Msg>(raw).is_none());
+        assert_eq!(decode_json::<Msg>(raw).unwrap().name, "last");
+        // Versions it does not speak, and a `v` that is no integer, go the careful way.
+        assert!(decode_well_formed::<Msg>(br#"{"v":9,"name":"a","items":[]}"#).is_none());
+        assert!(decode_well_formed::<Msg>(br#"{"v":"2","name":"a","items":[]}"#).is_none());
     }
 
     #[test]

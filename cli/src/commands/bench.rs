@@ -124,6 +124,67 @@ async fn time_goals(client: &gam_bus::skill::SkillClient, goals: usize) -> Resul
     Ok(ms)
 }
 
+/// Put -> subscriber callback -> put back -> the waiting task, `n` round trips (after 20
+/// unmeasured ones), milliseconds, sorted: what zenoh itself costs on these sessions.
+async fn zenoh_floor(server: &zenoh::Session, client: &zenoh::Session, n: usize) -> Result<Vec<f64>> {
+    use zenoh::qos::CongestionControl;
+    use zenoh::Wait;
+    let zerr = |e: zenoh::Error| anyhow::anyhow!("{e}");
+    let pong = std::sync::Arc::new(
+        server
+            .declare_publisher("bench/floor/pong")
+            .express(true)
+            .congestion_control(CongestionControl::Block)
+            .await
+            .map_err(zerr)?,
+    );
+    let echo = pong.clone();
+    let _echo = server
+        .declare_subscriber("bench/floor/ping")
+        .callback(move |sample| {
+            let _ = echo.put(sample.payload().clone()).wait();
+        })
+        .await
+        .map_err(zerr)?;
+    let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel();
+    let _pongs = client
+        .declare_subscriber("bench/floor/pong")
+        .callback(move |sample| {
+            let _ = tx.send(sample.payload().len());
+        })
+        .await
+        .map_err(zerr)?;
+    let ping = client
+        .declare_publisher("bench/floor/ping")
+        .express(true)
+        .congestion_control(CongestionControl::Block)
+        .await
+        .map_err(zerr)?;
+    let deadline = std::time::Duration::from_secs(10);
+    // The subscriptions propagate to the other session asynchronously.
+    let started = Instant::now();
+    while !(ping.matching_status().await.map_err(zerr)?.matching()
+        && pong.matching_status().await.map_err(zerr)?.matching())
+    {
+        anyhow::ensure!(started.elapsed() < deadline, "the floor's echo subscriber never matched");
+        tokio::time::sleep(std::time::Duration::from_millis(5)).await;
+    }
+    let mut ms = Vec::with_capacity(n);
+    for i in 0..n + 20 {
+        let t = Instant::now();
+        ping.put(vec![0_u8; 64]).await.map_err(zerr)?;
+        tokio::time::timeout(deadline, rx.recv())
+            .await
+            .map_err(|_| anyhow::anyhow!("no pong within {} s (round trip {i})", deadline.as_secs()))?
+            .ok_or_else(|| anyhow::anyhow!("the pong subscriber closed"))?;
+        if i >= 20 {
+            ms.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+    }
+    ms.sort_by(f64::total_cmp);
+    Ok(ms)
+}
+
 #[allow(clippy::print_stdout)]
 pub fn skill_rtt(args: SkillRttArgs) -> Result<()> {
     use gam_bus::skill::{SkillClient, SkillServer};
@@ -137,6 +198,16 @@ pub fn skill_rtt(args: SkillRttArgs) -> Result<()> {
         let _server = SkillServer::start(&server_session, &keys, "echo", std::sync::Arc::new(EchoSkill)).await?;
         let client = SkillClient::new(client_session.clone(), keys, "echo");
         client.wait_alive(std::time::Duration::from_secs(10)).await?;
+        // The floor under both forms: a bare put, answered by a put from the other
+        // session's subscriber callback, awaited by a task as the skill client awaits.
+        let ms = zenoh_floor(&server_session, &client_session, args.goals).await?;
+        let at = |q: f64| ms[((ms.len() - 1) as f64 * q).round() as usize];
+        println!(
+            "zenoh floor: put -> subscriber callback -> put back over the same sessions, {} round trips: p50 {:.3} ms, p99 {:.3} ms",
+            ms.len(),
+            at(0.5),
+            at(0.99)
+        );
         // Both goal forms, the put form (what the client uses) last.
         for (form, client) in [("query form", client.clone().query_form_only()), ("put form", client)] {
             let ms = time_goals(&client, args.goals).await?;
