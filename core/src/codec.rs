@@ -228,25 +228,22 @@ pub fn decode_bulk<T: DeserializeOwned>(bytes: &[u8]) -> Result<(T, Vec<Blob>), 
     };
     let mut blobs = Vec::with_capacity(descs.len());
     for d in descs {
-        let elems: usize = d.shape.iter().product();
-        if elems * d.dtype.size_bytes() != d.nbytes {
+        // Sizes come from the wire: checked, so that a hostile header is an error, not
+        // an overflow.
+        let needed = d.shape.iter().try_fold(d.dtype.size_bytes(), |acc, &n| acc.checked_mul(n));
+        if needed != Some(d.nbytes) {
+            let needed = needed.map_or_else(|| "more than the address space".to_owned(), |n| n.to_string());
             return Err(CodecError::Blob {
                 name: d.name,
-                message: format!(
-                    "shape {:?} of {:?} needs {} bytes, header says {}",
-                    d.shape,
-                    d.dtype,
-                    elems * d.dtype.size_bytes(),
-                    d.nbytes
-                ),
+                message: format!("shape {:?} of {:?} needs {needed} bytes, header says {}", d.shape, d.dtype, d.nbytes),
             });
         }
         let end = d.offset.checked_add(d.nbytes).filter(|e| *e <= payload.len()).ok_or_else(|| CodecError::Blob {
             name: d.name.clone(),
             message: format!(
-                "bytes {}..{} run past the array section ({} bytes)",
+                "{} bytes at offset {} run past the array section ({} bytes)",
+                d.nbytes,
                 d.offset,
-                d.offset + d.nbytes,
                 payload.len()
             ),
         })?;
@@ -387,6 +384,20 @@ mod tests {
         assert_eq!(blobs[1].bytes, rgb);
         let d = f32_from_le_bytes(&blobs[0].bytes);
         assert!(d[1].is_nan() && d[2] == 2.5);
+        // Sizes that overflow are errors naming the blob, not panics.
+        for (shape, offset, nbytes) in
+            [(vec![usize::MAX / 2, 4], 0, 8), (vec![2, 2], usize::MAX - 1, 16), (vec![1 << 40, 1 << 40], 0, 0)]
+        {
+            let mut v = serde_json::to_value(&m).unwrap();
+            v["blobs"] = serde_json::json!([{"name": "huge", "dtype": "f32", "shape": shape, "offset": offset, "nbytes": nbytes}]);
+            let header = serde_json::to_vec(&v).unwrap();
+            let mut raw = BULK_MAGIC.to_vec();
+            raw.extend_from_slice(&(header.len() as u32).to_le_bytes());
+            raw.extend_from_slice(&header);
+            raw.extend_from_slice(&[0; 16]);
+            let err = decode_bulk::<Msg>(&raw).unwrap_err();
+            assert!(matches!(&err, CodecError::Blob { name, .. } if name == "huge"), "{err}");
+        }
         // Truncated payload: the blob that runs past the end is named.
         let err = decode_bulk::<Msg>(&bytes[..bytes.len() - 2]).unwrap_err();
         assert!(matches!(&err, CodecError::Blob { name, .. } if name == "rgb"), "{err}");

@@ -41,7 +41,11 @@ macro_rules! plane {
 
             /// An image from raw row-major values; the length must match the size.
             pub fn from_raw(width_px: u32, height_px: u32, data: Vec<$t>) -> Result<Self, ImageError> {
-                let expected = width_px as usize * height_px as usize * $channels;
+                // Sizes may come from the wire: an overflowing product matches no data.
+                let expected = (width_px as usize)
+                    .checked_mul(height_px as usize)
+                    .and_then(|n| n.checked_mul($channels))
+                    .unwrap_or(usize::MAX);
                 if data.len() != expected {
                     return Err(ImageError::SizeMismatch {
                         what: $what,

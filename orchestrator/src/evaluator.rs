@@ -376,6 +376,21 @@ impl Evaluator for SimEvaluator {
     ) -> Result<Verdict, EvaluatorError> {
         let check = StepCheck::new(trial, step, &self.start).map_err(EvaluatorError::Rule)?;
         let values = world.truth(&check.predicates).await?.values;
+        // One value per predicate asked, in order: a world that answers fewer (or more)
+        // would score the step on values that belong to no predicate.
+        if values.len() != check.predicates.len() {
+            return Err(EvaluatorError::World(gam_bus::BusError::Decode {
+                key: "sim/truth".into(),
+                error: gam_core::codec::CodecError::Schema {
+                    field: "values".into(),
+                    message: format!(
+                        "{} values for {} predicates (one per predicate, in order)",
+                        values.len(),
+                        check.predicates.len()
+                    ),
+                },
+            }));
+        }
         Ok(match check.achieved(&values, iteration) {
             Achieved::Yes => Verdict::judged(true, None),
             Achieved::No => Verdict::judged(false, None),
@@ -461,5 +476,51 @@ impl Evaluator for OperatorEvaluator {
             .map_err(|e| EvaluatorError::Operator(e.to_string()))?
             .map_err(EvaluatorError::Operator)?;
         Ok(Verdict { completed: label.completed, cause: label.cause, label: Some(label) })
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used)]
+mod tests {
+    use super::*;
+    use gam_core::codec;
+    use gam_core::wire::{RobotState, TruthReply, PROTOCOL_VERSION};
+    use zenoh::Wait;
+
+    /// A world whose `sim/truth` answers no values, whatever it is asked: the step is an
+    /// error naming the key and the field, not a step scored on missing values.
+    #[tokio::test(flavor = "multi_thread")]
+    async fn a_truth_reply_with_too_few_values_is_an_error_naming_the_key() {
+        let session = gam_bus::open(&gam_bus::BusConfig::default()).await.unwrap();
+        let keys = gam_core::KeySpace::new("test/short-truth").unwrap();
+        let _truth = session
+            .declare_queryable(keys.sim_truth())
+            .callback(|query| {
+                let reply = TruthReply {
+                    v: PROTOCOL_VERSION,
+                    sim_time_s: 0.0,
+                    state: RobotState {
+                        v: PROTOCOL_VERSION,
+                        seq: 0,
+                        stamp_s: 0.0,
+                        q_rad: gam_core::robot::PANDA_READY_Q,
+                        gripper_width_m: 0.08,
+                    },
+                    objects: Vec::new(),
+                    held: None,
+                    values: Vec::new(),
+                };
+                let _ = query.reply(query.key_expr().clone(), codec::encode_json(&reply)).wait();
+            })
+            .await
+            .unwrap();
+        let world = WorldClient::new(session.clone(), keys, "front");
+        let scenario = gam_scenarios::builtin().unwrap().into_iter().find(|s| s.name() == "sort_into_bowls").unwrap();
+        let variant = gam_scenarios::Variant::Id;
+        let trial = scenario.trial(variant, 0, scenario.trial_seed(0, variant, 0)).unwrap();
+        let mut evaluator = SimEvaluator::default();
+        evaluator.begin_episode(&world).await.unwrap();
+        let err = evaluator.score(&world, &trial, &trial.steps[0], 0).await.unwrap_err().to_string();
+        assert!(err.contains("sim/truth") && err.contains("values") && err.contains("0 values for"), "{err}");
     }
 }
