@@ -25,6 +25,8 @@ pub enum StepCause {
     PlannerFailed,
     /// The planner answered, with no usable point after asking again.
     PlannerUnusable,
+    /// The planner's server is taken as down (its circuit breaker is open): not asked.
+    PlannerUnavailable,
     /// The planner selected something else than the target.
     PlannerWrong,
     /// The tracker lost the target.
@@ -48,10 +50,11 @@ pub enum StepCause {
 
 impl StepCause {
     /// Every cause, in the report's order (the operator page offers them).
-    pub const ALL: [StepCause; 15] = [
+    pub const ALL: [StepCause; 16] = [
         StepCause::PlannerNone,
         StepCause::PlannerFailed,
         StepCause::PlannerUnusable,
+        StepCause::PlannerUnavailable,
         StepCause::PlannerWrong,
         StepCause::TrackerLost,
         StepCause::TargetNotGrounded,
@@ -71,6 +74,7 @@ impl StepCause {
             StepCause::PlannerNone => "planner-none",
             StepCause::PlannerFailed => "planner-failed",
             StepCause::PlannerUnusable => "planner-unusable",
+            StepCause::PlannerUnavailable => "planner-unavailable",
             StepCause::PlannerWrong => "planner-wrong",
             StepCause::TrackerLost => "tracker-lost",
             StepCause::TargetNotGrounded => "target-not-grounded",

@@ -447,6 +447,7 @@ async fn run_step(
                 stream.note(format!("planner failed on {id}: {e}"));
                 last_cause = Some(match e {
                     gam_planners::PlannerError::Unusable { .. } => StepCause::PlannerUnusable,
+                    gam_planners::PlannerError::Unavailable { .. } => StepCause::PlannerUnavailable,
                     _ => StepCause::PlannerFailed,
                 });
                 continue;

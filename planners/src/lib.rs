@@ -66,6 +66,10 @@ pub enum PlannerError {
     /// cause `planner-unusable`).
     #[error("planner `{planner}`: no usable answer: {message}")]
     Unusable { planner: String, message: String },
+    /// The planner's server is taken as down and the request was not sent (the step's
+    /// cause `planner-unavailable`).
+    #[error("planner `{planner}`: unavailable: {message}")]
+    Unavailable { planner: String, message: String },
     /// A `--planner` spec the registry cannot build (unknown name, missing argument).
     #[error(transparent)]
     Spec(#[from] PluginError),

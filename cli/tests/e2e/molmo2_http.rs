@@ -5,7 +5,8 @@
 //! are none.", 500 then success (retried), 429 (retried), 400 (not retried), an answer
 //! slower than the timeout, and a refused connection; unusable answers asked again with a
 //! follow-up (garbage once, garbage always, an answer cut at max_tokens, a point off the
-//! table).
+//! table); a dead server opens the circuit breaker (calls fail at once) until a probe
+//! finds it back.
 
 use std::path::PathBuf;
 use std::time::Duration;
@@ -421,5 +422,54 @@ async fn a_start_position_on_an_earlier_image_of_the_same_view_is_used() {
     });
     let (r, _) = ask_start_position(&mut p, frame(0, 20)).await;
     assert!(r.is_err());
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn a_dead_server_opens_the_breaker_and_a_probe_closes_it() {
+    let dir = temp_dir("breaker");
+    let answer = || Reply::Answer(r#"<points coords="1 1 437 250">red block</points>"#.into());
+    let server = ChatServer::start(move |_| answer()).unwrap();
+    let url = server.url().to_owned();
+    let mut p = planner(&server, &dir, |c| {
+        c.http.retries = 1;
+        c.http.breaker_failures = 2;
+        c.http.breaker_probe_s = 0.05;
+    });
+    let q = query("object", "the red block", QueryForm::Object);
+    assert!(select_one(&mut p, &q).await.0.is_ok(), "the server answers");
+    drop(server);
+    // Two calls in a row fail on the transport (each after its retry): the second opens
+    // the breaker, and says so in its record.
+    for k in 0..2 {
+        let (r, t) = select_one(&mut p, &q).await;
+        assert!(r.unwrap_err().contains("cannot connect"), "call {k}");
+        assert_eq!((t[0]["outcome"].as_str(), t[0]["attempts"].as_array().unwrap().len()), (Some("failed"), 2));
+        let breaker = t[0].get("breaker").and_then(|b| b.as_str());
+        match k {
+            0 => assert_eq!(breaker, None),
+            _ => assert!(breaker.unwrap().starts_with("opened after 2 calls in a row"), "{breaker:?}"),
+        }
+    }
+    // Open: the next call is not sent (no attempt) and fails as unavailable.
+    let (r, t) = select_one(&mut p, &q).await;
+    let e = r.unwrap_err();
+    assert!(e.contains("unavailable") && e.contains("taken as down"), "{e}");
+    assert_eq!(t[0]["outcome"], "unavailable");
+    assert!(t[0]["attempts"].as_array().unwrap().is_empty());
+    // The server comes back on its port: the probe closes the breaker and calls go out.
+    let back = ChatServer::start_at(&url, move |_| answer()).unwrap();
+    let mut closed = None;
+    for _ in 0..200 {
+        let (r, t) = select_one(&mut p, &q).await;
+        if r.is_ok() {
+            closed = Some(t);
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let t = closed.expect("the probe never closed the breaker");
+    assert!(t[0]["breaker"].as_str().unwrap().starts_with("closed: the server answered a probe"), "{t:?}");
+    assert_eq!(back.requests().len(), 1, "only the call after the probe reached the server");
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -20,6 +20,8 @@
 //! retries = 3                         # after the first attempt
 //! backoff_initial_s = 0.5             # doubled per retry, equal jitter
 //! backoff_max_s = 8.0
+//! breaker_failures = 3                # calls in a row failing on the transport; then fail at once
+//! breaker_probe_s = 5.0               # until GET /v1/models answers (probed this often); 0 failures: off
 //! # ca_file = "/etc/gam/lab-ca.pem"  # extra root certificates for https://
 //!
 //! [auth]
@@ -119,6 +121,11 @@ pub struct HttpConfig {
     /// A PEM file of extra root certificates for an `https://` server whose certificate
     /// is not signed by a public authority (a lab's own CA); the public roots stay trusted.
     pub ca_file: Option<PathBuf>,
+    /// Calls in a row that fail on the transport (refused, timeout, 429, 5xx, after their
+    /// retries) before the client takes the server as down and fails at once; 0: never.
+    pub breaker_failures: u32,
+    /// While the server is taken as down, how often `GET <base>/v1/models` is probed.
+    pub breaker_probe_s: f64,
 }
 
 impl Default for HttpConfig {
@@ -130,6 +137,8 @@ impl Default for HttpConfig {
             backoff_initial_s: 0.5,
             backoff_max_s: 8.0,
             ca_file: None,
+            breaker_failures: 3,
+            breaker_probe_s: 5.0,
         }
     }
 }
@@ -371,6 +380,7 @@ impl Molmo2Config {
             ("http.connect_timeout_s", h.connect_timeout_s),
             ("http.request_timeout_s", h.request_timeout_s),
             ("http.backoff_max_s", h.backoff_max_s),
+            ("http.breaker_probe_s", h.breaker_probe_s),
         ] {
             if !(v.is_finite() && v > 0.0) {
                 return Err(bad(field, format!("expected seconds > 0, got {v}")));

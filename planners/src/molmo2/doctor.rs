@@ -105,7 +105,7 @@ pub fn check_probe(
     let cut = exchange.finish_reason.as_deref() == Some("length");
     let placement_fix = "image token placement: the model does not tie the captions to their images (Molmo2 places image tokens before the text): name the current image by its place in the templates, e.g. `prompts.object = \"Point to {query} in the last of the {images} images.\"`".to_owned();
     match exchange.outcome {
-        ExchangeOutcome::Failed => {
+        ExchangeOutcome::Failed | ExchangeOutcome::Unavailable => {
             let error = exchange.error.clone().unwrap_or_default();
             Finding::failed(check, error.clone(), explain_error(&error))
         }

@@ -11,6 +11,7 @@ use std::time::{Duration, Instant};
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
+use super::breaker::{Admit, Breaker, Transition};
 use super::config::{AuthConfig, HttpConfig};
 
 /// At most this much of an error body goes into messages.
@@ -66,6 +67,12 @@ pub enum ChatError {
     BadAnswer { message: String },
     #[error("request failed: {message}")]
     Other { message: String },
+    /// The circuit breaker is open: the call was not sent.
+    #[error(
+        "the server is taken as down: {failures} calls in a row failed on the transport {open_for_s:.1} s ago; \
+         failing at once until it answers a probe (`http.breaker_failures`, `http.breaker_probe_s`)"
+    )]
+    Unavailable { failures: u32, open_for_s: f64 },
 }
 
 impl ChatError {
@@ -74,7 +81,7 @@ impl ChatError {
         match self {
             Self::Timeout { .. } | Self::Connect { .. } => true,
             Self::Status { status, .. } => *status == 429 || *status >= 500,
-            Self::BadAnswer { .. } | Self::Other { .. } => false,
+            Self::BadAnswer { .. } | Self::Other { .. } | Self::Unavailable { .. } => false,
         }
     }
 }
@@ -115,6 +122,8 @@ pub struct ChatClient {
     client: reqwest::Client,
     key: Option<ApiKey>,
     http: HttpConfig,
+    /// Shared by the client's clones.
+    breaker: Breaker,
 }
 
 #[derive(Deserialize)]
@@ -215,7 +224,8 @@ impl ChatClient {
             }
         }
         let client = builder.build().map_err(|e| format!("cannot build the HTTP client: {e}"))?;
-        Ok(Self { endpoint: endpoint.to_owned(), client, key, http: http.clone() })
+        let breaker = Breaker::new(http.breaker_failures, http.breaker_probe_s);
+        Ok(Self { endpoint: endpoint.to_owned(), client, key, http: http.clone(), breaker })
     }
 
     pub fn endpoint(&self) -> &str {
@@ -293,12 +303,48 @@ impl ChatClient {
         }
     }
 
-    /// `GET <base>/v1/models` beside the endpoint, once: the model ids the server serves.
-    pub async fn list_models(&self) -> Result<Vec<String>, ChatError> {
-        let url = match self.endpoint.strip_suffix("/chat/completions") {
+    /// `<base>/v1/models` beside the endpoint.
+    fn models_url(&self) -> String {
+        match self.endpoint.strip_suffix("/chat/completions") {
             Some(base) => format!("{base}/models"),
             None => format!("{}/models", self.endpoint.trim_end_matches('/')),
-        };
+        }
+    }
+
+    /// The breaker's state changes since the last call (each reported once).
+    pub fn take_breaker_transitions(&self) -> Vec<Transition> {
+        self.breaker.take_transitions()
+    }
+
+    /// Probes `GET <base>/v1/models` every `http.breaker_probe_s` while the breaker is
+    /// open; the first HTTP answer below 500 closes it. Stops with the client.
+    fn spawn_probe(&self) {
+        let (client, url, key, breaker) =
+            (self.client.clone(), self.models_url(), self.key.clone(), self.breaker.downgrade());
+        let every = self.breaker.probe_every();
+        let timeout = Duration::from_secs_f64(self.http.connect_timeout_s).max(every);
+        tokio::spawn(async move {
+            loop {
+                tokio::time::sleep(every).await;
+                let Some(breaker) = breaker.upgrade() else { return };
+                if !breaker.is_open() {
+                    return;
+                }
+                let mut request = client.get(&url).timeout(timeout);
+                if let Some(ApiKey(k)) = &key {
+                    request = request.bearer_auth(k);
+                }
+                if request.send().await.is_ok_and(|r| r.status().as_u16() < 500) {
+                    breaker.close();
+                    return;
+                }
+            }
+        });
+    }
+
+    /// `GET <base>/v1/models` beside the endpoint, once: the model ids the server serves.
+    pub async fn list_models(&self) -> Result<Vec<String>, ChatError> {
+        let url = self.models_url();
         let mut request = self.client.get(&url);
         if let Some(ApiKey(k)) = &self.key {
             request = request.bearer_auth(k);
@@ -312,8 +358,22 @@ impl ChatClient {
         parse_models(&text).map_err(|message| ChatError::BadAnswer { message })
     }
 
-    /// Posts `body` (a chat-completions request) with the retry policy.
+    /// Posts `body` (a chat-completions request) with the retry policy, unless the
+    /// circuit breaker is open (then it fails at once, with no attempt).
     pub async fn complete(&self, body: &serde_json::Value) -> CallOutcome {
+        if let Admit::FailFast { open_for_s } = self.breaker.admit() {
+            let failures = self.http.breaker_failures;
+            return CallOutcome { result: Err(ChatError::Unavailable { failures, open_for_s }), attempts: Vec::new() };
+        }
+        let outcome = self.complete_with_retries(body).await;
+        let transport = outcome.result.as_ref().err().filter(|e| e.retryable()).map(ToString::to_string);
+        if self.breaker.record(transport.as_deref()) {
+            self.spawn_probe();
+        }
+        outcome
+    }
+
+    async fn complete_with_retries(&self, body: &serde_json::Value) -> CallOutcome {
         let mut attempts = Vec::new();
         let mut n = 0;
         loop {

@@ -1,10 +1,11 @@
 //! Molmo2 (allenai/Molmo2-8B) as a planner: reading the model's pointing answers
 //! ([`parse`]) into points on the current frame, with the record of every point it did not
 //! use; the configuration ([`config`]); an OpenAI-compatible chat-completions client with
-//! retries ([`http`]); the planner that asks a served Molmo2 ([`planner`],
+//! retries and a circuit breaker ([`http`], [`breaker`]); the planner that asks a served Molmo2 ([`planner`],
 //! `--planner molmo2=URL`); and the checks `gam planner doctor` runs on a server
 //! ([`doctor`]).
 
+pub mod breaker;
 pub mod config;
 pub mod doctor;
 pub mod http;

@@ -210,7 +210,24 @@ impl ChatServer {
         models: Models,
         handler: impl Fn(&SeenRequest) -> Reply + Send + Sync + 'static,
     ) -> std::io::Result<Self> {
-        let server = tiny_http::Server::http("127.0.0.1:0").map_err(std::io::Error::other)?;
+        Self::listen("127.0.0.1:0", models, handler)
+    }
+
+    /// [`Self::start`] on the port of `url` (a server that was stopped comes back).
+    pub fn start_at(
+        url: &str,
+        handler: impl Fn(&SeenRequest) -> Reply + Send + Sync + 'static,
+    ) -> std::io::Result<Self> {
+        let addr = url.trim_start_matches("http://");
+        Self::listen(addr, Models::List(vec!["allenai/Molmo2-8B".into()]), handler)
+    }
+
+    fn listen(
+        addr: &str,
+        models: Models,
+        handler: impl Fn(&SeenRequest) -> Reply + Send + Sync + 'static,
+    ) -> std::io::Result<Self> {
+        let server = tiny_http::Server::http(addr).map_err(std::io::Error::other)?;
         let port = server.server_addr().to_ip().map(|a| a.port()).unwrap_or(0);
         let server = Arc::new(server);
         let seen: Arc<Mutex<Vec<SeenRequest>>> = Arc::default();
