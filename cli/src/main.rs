@@ -116,6 +116,9 @@ enum Bench {
     /// Episodes per second for several --workers counts, on the embedded defaults and
     /// with a planner answering after a fixed delay.
     EvalScaling(commands::eval_bench::BenchEvalScalingArgs),
+    /// The default suite again and again in one process, with its memory, file
+    /// descriptors, sockets and threads sampled every 50 episodes.
+    Soak(commands::eval_bench::BenchSoakArgs),
 }
 
 /// Logs to stderr and ignores write errors: a closed stderr (a pipe whose reader left)
@@ -161,6 +164,7 @@ fn main() -> Result<()> {
         Command::Bench { what: Bench::Record(args) } => commands::eval_bench::bench_record(args),
         Command::Bench { what: Bench::Head(args) } => commands::head::bench(args),
         Command::Bench { what: Bench::EvalScaling(args) } => commands::eval_bench::bench_eval_scaling(args),
+        Command::Bench { what: Bench::Soak(args) } => commands::eval_bench::bench_soak(args),
         Command::Head { what: HeadCmd::Init(args) } => commands::head::init(args),
         Command::Demo(args) => commands::demo::run(args),
         Command::Eval(args) => commands::eval::eval(args),

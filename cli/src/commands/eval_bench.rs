@@ -1,4 +1,5 @@
-//! `gam bench record` and `gam bench eval-scaling`: whole evals, timed.
+//! `gam bench record`, `gam bench eval-scaling` and `gam bench soak`: whole evals, timed
+//! or watched.
 
 use std::path::PathBuf;
 
@@ -173,6 +174,183 @@ pub fn bench_eval_scaling(args: BenchEvalScalingArgs) -> Result<()> {
             counts.iter().map(u32::to_string).collect::<Vec<_>>().join(", "),
             if identical { "yes" } else { "NO" }
         );
+    }
+    Ok(())
+}
+
+#[derive(Debug, clap::Args)]
+pub struct BenchSoakArgs {
+    /// Episodes to run in all (whole rounds of the default suite, the last one cut short
+    /// by its trial counts when needed).
+    #[arg(long, default_value_t = 1000)]
+    pub episodes: usize,
+    /// Sample the process every this many episodes.
+    #[arg(long, default_value_t = 50)]
+    pub sample_every: usize,
+    /// Where each round's run directory goes (`round-NNN/`, removed once read).
+    #[arg(long, default_value = "runs/bench-soak")]
+    pub out: PathBuf,
+}
+
+/// What the process holds at one moment (Linux: from `/proc/self`).
+#[derive(Debug, Clone, Copy)]
+struct ProcessSample {
+    rss_kb: Option<u64>,
+    fds: Option<usize>,
+    sockets: Option<usize>,
+    threads: Option<u64>,
+}
+
+impl ProcessSample {
+    fn now() -> Self {
+        let status = std::fs::read_to_string("/proc/self/status").ok();
+        let field = |name: &str| -> Option<u64> {
+            let line = status.as_deref()?.lines().find(|l| l.starts_with(name))?;
+            line[name.len()..].split_whitespace().next()?.parse().ok()
+        };
+        let links: Option<Vec<String>> = std::fs::read_dir("/proc/self/fd").ok().map(|d| {
+            d.filter_map(|e| e.ok())
+                .filter_map(|e| std::fs::read_link(e.path()).ok())
+                .map(|p| p.to_string_lossy().into_owned())
+                .collect()
+        });
+        Self {
+            rss_kb: field("VmRSS:"),
+            // Less the one `read_dir` itself holds open.
+            fds: links.as_ref().map(|l| l.len().saturating_sub(1)),
+            sockets: links.as_ref().map(|l| l.iter().filter(|p| p.starts_with("socket:")).count()),
+            threads: field("Threads:"),
+        }
+    }
+}
+
+/// Lines of `episodes.jsonl` under `out`: the episodes this round has finished.
+fn finished_in(out: &std::path::Path) -> usize {
+    std::fs::read_to_string(out.join("episodes.jsonl")).map_or(0, |t| t.lines().count())
+}
+
+/// `gam bench soak`: the default suite again and again in one process (each round with
+/// fresh embedded worlds, skills and sessions, as `gam eval` makes them), sampling the
+/// process's resident memory, open file descriptors, sockets and threads every
+/// `sample_every` episodes; the growth from the first sample to the last (target: RSS
+/// under 10%), and every episode that ended in an error.
+#[allow(clippy::print_stdout)]
+pub fn bench_soak(args: BenchSoakArgs) -> Result<()> {
+    use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+    use std::sync::{Arc, Mutex};
+    anyhow::ensure!(args.episodes > 0 && args.sample_every > 0, "--episodes and --sample-every must be at least 1");
+    let defaults = default_eval_args()?;
+    let scenarios = load_scenarios(&[])?;
+    let per_round = gam_orchestrator::suite::plan(&scenarios, None, None).len();
+    anyhow::ensure!(per_round > 0, "the default suite has no episodes");
+    let run = defaults.run.clone();
+    // The sampler: every 100 ms, the episodes finished so far; a sample at each multiple.
+    let before = Arc::new(AtomicUsize::new(0));
+    let current: Arc<Mutex<Option<PathBuf>>> = Arc::default();
+    let samples: Arc<Mutex<Vec<(usize, ProcessSample)>>> = Arc::default();
+    let stop = Arc::new(AtomicBool::new(false));
+    let sampler = {
+        let (before, current, samples, stop) = (before.clone(), current.clone(), samples.clone(), stop.clone());
+        let every = args.sample_every;
+        std::thread::spawn(move || {
+            let mut next = every;
+            while !stop.load(Ordering::Relaxed) {
+                let now = before.load(Ordering::Relaxed)
+                    + current.lock().ok().and_then(|c| c.as_deref().map(finished_in)).unwrap_or(0);
+                if now >= next {
+                    if let Ok(mut s) = samples.lock() {
+                        s.push((now, ProcessSample::now()));
+                    }
+                    next = (now / every + 1) * every;
+                }
+                std::thread::sleep(std::time::Duration::from_millis(100));
+            }
+        })
+    };
+    let started = std::time::Instant::now();
+    let mut errors = Vec::new();
+    let mut done = 0;
+    let mut round = 0;
+    let result = (|| -> Result<()> {
+        while done < args.episodes {
+            let out = args.out.join(format!("round-{round:03}"));
+            let _ = std::fs::remove_dir_all(&out);
+            let left = args.episodes - done;
+            // A last round shorter than the suite: fewer trials per task and variant.
+            let counts = if left >= per_round {
+                super::eval::TrialCounts { trials_id: None, trials_ood: None }
+            } else {
+                let per_cell = u32::try_from(left.div_ceil(scenarios.len() * 2)).unwrap_or(u32::MAX).max(1);
+                super::eval::TrialCounts { trials_id: Some(per_cell), trials_ood: Some(per_cell) }
+            };
+            let eval_args = EvalArgs { counts, out: out.clone(), ..defaults.clone() };
+            if let Ok(mut c) = current.lock() {
+                *c = Some(out.clone());
+            }
+            let (report, n, wall_s) = eval_one(&scenarios, &eval_args, &run, &out)?;
+            let text = std::fs::read_to_string(out.join("episodes.jsonl"))
+                .with_context(|| format!("reading {}", out.join("episodes.jsonl").display()))?;
+            // Steps that ended because something broke (not because the task failed).
+            for line in text.lines() {
+                let v: serde_json::Value = serde_json::from_str(line).context("an episodes.jsonl line")?;
+                for step in v["steps"].as_array().into_iter().flatten() {
+                    if let Some(cause @ ("internal" | "lost")) = step["cause"].as_str() {
+                        errors.push(format!(
+                            "round {round}: {} {} trial {}: {cause}",
+                            v["task"], v["variant"], v["trial"]
+                        ));
+                    }
+                }
+            }
+            before.fetch_add(n, Ordering::Relaxed);
+            if let Ok(mut c) = current.lock() {
+                *c = None;
+            }
+            done += n;
+            let pct = |v: Option<f64>| v.map_or_else(|| "n/a".to_owned(), |v| format!("{:.1}%", v * 100.0));
+            println!(
+                "round {round}: {n} episodes in {wall_s:.1} s, step completion ID {} OOD {}; {done} episodes in all",
+                pct(report.average.id),
+                pct(report.average.ood)
+            );
+            std::fs::remove_dir_all(&out).with_context(|| format!("removing {}", out.display()))?;
+            round += 1;
+        }
+        Ok(())
+    })();
+    stop.store(true, Ordering::Relaxed);
+    let _ = sampler.join();
+    result?;
+    let samples = samples.lock().map(|s| s.clone()).unwrap_or_default();
+    let show = |v: Option<u64>| v.map_or_else(|| "n/a".to_owned(), |v| v.to_string());
+    println!("soak: {done} episodes in {:.1} s, one process", started.elapsed().as_secs_f64());
+    println!("| episodes | RSS MB | open fds | sockets | threads |");
+    println!("|---|---|---|---|---|");
+    for (n, s) in &samples {
+        println!(
+            "| {n} | {} | {} | {} | {} |",
+            s.rss_kb.map_or_else(|| "n/a".to_owned(), |kb| format!("{:.1}", kb as f64 / 1024.0)),
+            show(s.fds.map(|v| v as u64)),
+            show(s.sockets.map(|v| v as u64)),
+            show(s.threads)
+        );
+    }
+    if let (Some((n0, first)), Some((n1, last))) = (samples.first(), samples.last()) {
+        if let (Some(a), Some(b)) = (first.rss_kb, last.rss_kb) {
+            let growth = (b as f64 / a.max(1) as f64 - 1.0) * 100.0;
+            println!("RSS from episode {n0} to {n1}: {growth:+.1}% (target: under 10%)");
+        }
+        println!(
+            "open fds from episode {n0} to {n1}: {} -> {}; sockets {} -> {}",
+            show(first.fds.map(|v| v as u64)),
+            show(last.fds.map(|v| v as u64)),
+            show(first.sockets.map(|v| v as u64)),
+            show(last.sockets.map(|v| v as u64))
+        );
+    }
+    println!("steps that ended `internal` or `lost` (something broke): {}", errors.len());
+    for e in errors.iter().take(20) {
+        println!("  {e}");
     }
     Ok(())
 }
