@@ -5,26 +5,13 @@
 
 #![allow(clippy::unwrap_used)]
 
-use gam_core::codec;
-use gam_core::planner_wire::{decode_select_request, PlannerSelectReply};
-use gam_core::robot_info::RobotInfo;
-use gam_core::skill_wire::{decode_track_request, SkillGoal, SkillReply, TrackReply, TrackerReinit};
-use gam_core::wire::{Frame, FrameHeader, TruthReply, PROTOCOL_VERSION};
+#[path = "support/decoders.rs"]
+mod decoders;
+
+use decoders::decode_all;
+use gam_core::wire::{Frame, FrameHeader, PROTOCOL_VERSION};
 use gam_core::{DepthImage, InstanceImage, Intrinsics, Pose, Rgb8Image};
 use proptest::prelude::*;
-
-fn decode_all(bytes: &[u8]) {
-    let _ = codec::decode_json::<SkillGoal>(bytes);
-    let _ = codec::decode_json::<SkillReply>(bytes);
-    let _ = codec::decode_json::<TrackerReinit>(bytes);
-    let _ = codec::decode_json::<TrackReply>(bytes);
-    let _ = codec::decode_json::<TruthReply>(bytes);
-    let _ = codec::decode_json::<RobotInfo>(bytes);
-    let _ = codec::decode_json::<PlannerSelectReply>(bytes);
-    let _ = Frame::decode(bytes);
-    let _ = decode_track_request(bytes);
-    let _ = decode_select_request(bytes);
-}
 
 fn small_frame() -> Vec<u8> {
     let (w, h) = (4, 3);

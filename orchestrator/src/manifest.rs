@@ -329,7 +329,7 @@ mod tests {
     #[test]
     fn secrets_are_redacted() {
         assert_eq!(redact_spec("vision"), "vision");
-        assert_eq!(redact_spec("molmo2=http://127.0.0.1:8000/v1"), "molmo2=http://127.0.0.1:8000/v1");
+        assert_eq!(redact_spec("molmo2=http://gpu-host:8000/v1"), "molmo2=http://gpu-host:8000/v1");
         assert_eq!(redact_spec("molmo2=https://me:pw@host:1/v1?x=1"), "molmo2=https://REDACTED@host:1/v1?x=1");
         assert_eq!(
             redact_spec("molmo2=http://h/v1?api_key=s3cret&model=m&Token=t"),

@@ -3,25 +3,12 @@
 //! error, never a panic, an overflow or an allocation the input did not pay for.
 #![no_main]
 
-use gam_core::codec;
-use gam_core::planner_wire::{decode_select_request, PlannerSelectReply};
-use gam_core::robot_info::RobotInfo;
-use gam_core::skill_wire::{decode_track_request, SkillGoal, SkillReply, TrackReply, TrackerReinit};
-use gam_core::wire::{Frame, TruthReply};
 use libfuzzer_sys::fuzz_target;
 
-fn all(bytes: &[u8]) {
-    let _ = codec::decode_json::<SkillGoal>(bytes);
-    let _ = codec::decode_json::<SkillReply>(bytes);
-    let _ = codec::decode_json::<TrackerReinit>(bytes);
-    let _ = codec::decode_json::<TrackReply>(bytes);
-    let _ = codec::decode_json::<TruthReply>(bytes);
-    let _ = codec::decode_json::<RobotInfo>(bytes);
-    let _ = codec::decode_json::<PlannerSelectReply>(bytes);
-    let _ = Frame::decode(bytes);
-    let _ = decode_track_request(bytes);
-    let _ = decode_select_request(bytes);
-}
+#[path = "../../tests/support/decoders.rs"]
+mod decoders;
+
+use decoders::decode_all as all;
 
 fuzz_target!(|data: &[u8]| {
     all(data);

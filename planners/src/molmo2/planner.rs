@@ -653,24 +653,15 @@ impl Planner for Molmo2Planner {
                         super::ellipsize(&answer, 200)
                     ),
                 }),
-                ExchangeOutcome::Unavailable => Some(PlannerError::Unavailable {
-                    planner: self.name(),
-                    message: format!(
-                        "{}: {}: {}",
-                        query.role,
-                        self.client.endpoint(),
-                        exchange.error.as_deref().unwrap_or("unavailable")
-                    ),
-                }),
-                ExchangeOutcome::Failed => Some(PlannerError::Failed {
-                    planner: self.name(),
-                    message: format!(
-                        "{}: {}: {}",
-                        query.role,
-                        self.client.endpoint(),
-                        exchange.error.as_deref().unwrap_or("failed")
-                    ),
-                }),
+                outcome @ (ExchangeOutcome::Failed | ExchangeOutcome::Unavailable) => {
+                    let (planner, endpoint) = (self.name(), self.client.endpoint());
+                    let error = exchange.error.as_deref().unwrap_or("no answer");
+                    let message = format!("{}: {endpoint}: {error}", query.role);
+                    Some(match outcome {
+                        ExchangeOutcome::Unavailable => PlannerError::Unavailable { planner, message },
+                        _ => PlannerError::Failed { planner, message },
+                    })
+                }
             };
             self.transcript.push(exchange);
             if let Some(e) = failure {
