@@ -11,6 +11,7 @@ use gam_core::PixelPoint;
 
 use super::*;
 use crate::{open, BusConfig};
+use zenoh::query::ConsolidationMode;
 
 /// Two feedbacks (chunks 0 and 1), then success after two chunks.
 struct TwoChunks;
