@@ -34,7 +34,9 @@ Options (`--set KEY=VALUE`): `config` (a TOML file in the format of gam's
 `max_tokens`, `temperature`, `retries_unusable`, `map_context_points` (`true`, `false`),
 `image.encoding` (`png`, `jpeg`; jpeg needs Pillow), `image.jpeg_quality`,
 `image.max_side_px`, `http.connect_timeout_s`, `http.request_timeout_s`, `http.retries`,
-`http.backoff_initial_s`, `http.backoff_max_s`, `http.ca_file`, `auth.api_key_env`
+`http.backoff_initial_s`, `http.backoff_max_s`, `http.ca_file`, `http.breaker_failures`,
+`http.breaker_probe_s` (the circuit breaker: after that many calls in a row fail on the
+transport, selections fail at once until `GET /v1/models` answers), `auth.api_key_env`
 (default `GAM_MOLMO2_API_KEY`), `auth.api_key_file`, `prompts.<form>` (templates with
 `{query}`, `{current}`, `{in_current}`, `{instruction}`, `{images}`, `{one_of}`,
 `{spot}`). The API key is sent as a bearer token and never logged or recorded.
@@ -239,6 +241,10 @@ class VlmConfig:
             raise bad("retries_unusable", f"0 to 10, got {self.retries_unusable}")
         if not 0 <= h.retries <= 20:
             raise bad("http.retries", f"0 to 20, got {h.retries}")
+        if h.breaker_failures < 0:
+            raise bad("http.breaker_failures", f"expected 0 or more, got {h.breaker_failures}")
+        if not (math.isfinite(h.breaker_probe_s) and h.breaker_probe_s > 0):
+            raise bad("http.breaker_probe_s", f"expected seconds > 0, got {_num(h.breaker_probe_s)}")
         for form in FORMS:
             unknown = unknown_variables(self.prompts[form])
             if unknown:
@@ -519,6 +525,12 @@ class VlmPlanner:
         result, attempts = self.client.complete(body([enc.data_url for enc in encoded]))
         ex["latency_ms"] = (time.perf_counter() - t) * 1e3
         ex["attempts"] = attempts
+        transitions = self.client.take_breaker_transitions()
+        if transitions:
+            ex["breaker"] = "; ".join(transitions)
+        if isinstance(result, ChatError) and result.kind == "unavailable":
+            ex["outcome"], ex["error"] = "unavailable", str(result)
+            return ex
         if isinstance(result, ChatError):
             n = len(attempts)
             ex["error"] = f"{result} (after {n} attempt{'' if n == 1 else 's'})"

@@ -8,7 +8,11 @@ the encoding of frames as image data URLs.
   429 and 5xx are retried up to ``retries`` times, waiting
   ``min(backoff_max_s, backoff_initial_s * 2^(n-1))`` with equal jitter, or a
   ``Retry-After`` of at most 60 s when longer; other statuses are not retried. An API
-  key goes out as a bearer token and is scrubbed from every message.
+  key goes out as a bearer token and is scrubbed from every message. After
+  ``breaker_failures`` calls in a row fail on the transport (those retried errors, after
+  their retries), the client takes the server as down: calls fail at once
+  (``unavailable``, no attempt) until a background probe of ``GET <base>/v1/models``,
+  every ``breaker_probe_s``, gets an answer below 500 (gam's circuit breaker).
 - :func:`read_api_key` reads the key from a file or an environment variable.
 - :func:`encode_image` writes a u8 [h, w, 3] frame as a PNG (written here, with zlib) or
   JPEG (needs Pillow) data URL, scaled down with a triangle filter so its longer side is
@@ -30,6 +34,7 @@ import random
 import socket
 import ssl
 import struct
+import threading
 import time
 import urllib.parse
 import zlib
@@ -102,6 +107,10 @@ class HttpConfig:
     backoff_max_s: float = 8.0
     #: Extra root certificates (PEM) for an https:// server.
     ca_file: Optional[str] = None
+    #: Calls in a row failing on the transport before the server is taken as down; 0: never.
+    breaker_failures: int = 3
+    #: While the server is taken as down, how often ``GET <base>/v1/models`` is probed.
+    breaker_probe_s: float = 5.0
 
 
 @dataclass
@@ -206,7 +215,7 @@ def encode_image(rgb: np.ndarray, config: ImageConfig) -> Encoded:
 @dataclass
 class ChatError(Exception):
     """Why one attempt failed: ``timeout``, ``connect``, ``status``, ``bad_answer`` or
-    ``other``."""
+    ``other``; ``unavailable`` when the circuit breaker kept the call from going out."""
 
     kind: str
     message: str
@@ -322,6 +331,12 @@ class ChatClient:
         self._port = parts.port or (443 if self._https else 80)
         self._path = (parts.path or "/") + (f"?{parts.query}" if parts.query else "")
         self._ssl: Optional[ssl.SSLContext] = None
+        # The circuit breaker: failures in a row, when it opened, state changes not yet
+        # handed to a record.
+        self._breaker = threading.Lock()
+        self._failures = 0
+        self._open_since: Optional[float] = None
+        self._transitions: list[str] = []
         if self._https:
             self._ssl = ssl.create_default_context()
             if config.ca_file:
@@ -406,9 +421,79 @@ class ChatClient:
             return max(jittered, retry_after_s)
         return jittered
 
+    def take_breaker_transitions(self) -> list[str]:
+        """The circuit breaker's state changes since the last call, each once: "opened
+        after N calls in a row failed on the transport (last: ...)" or "closed: ..."."""
+        with self._breaker:
+            out, self._transitions = self._transitions, []
+        return out
+
+    def _record(self, error: Optional[ChatError]) -> None:
+        with self._breaker:
+            if self._open_since is not None:
+                return
+            if error is None or not error.retryable:
+                self._failures = 0
+                return
+            self._failures += 1
+            if self.config.breaker_failures == 0 or self._failures < self.config.breaker_failures:
+                return
+            self._open_since = time.monotonic()
+            t = f"opened after {self._failures} calls in a row failed on the transport (last: {error})"
+            self._transitions.append(t)
+        log.warning("%s: circuit breaker %s", self.endpoint, t)
+        threading.Thread(target=self._probe, name="gam-chat-probe", daemon=True).start()
+
+    def _probe(self) -> None:
+        """While the breaker is open: ``GET <base>/v1/models`` every ``breaker_probe_s``;
+        the first answer below 500 closes it."""
+        path = self._path.split("?")[0]
+        suffix = "/chat/completions"
+        models = (path[: -len(suffix)] if path.endswith(suffix) else path.rstrip("/")) + "/models"
+        timeout = max(self.config.connect_timeout_s, self.config.breaker_probe_s)
+        while True:
+            time.sleep(self.config.breaker_probe_s)
+            conn: http.client.HTTPConnection
+            if self._https:
+                conn = http.client.HTTPSConnection(self._host, self._port, timeout=timeout, context=self._ssl)
+            else:
+                conn = http.client.HTTPConnection(self._host, self._port, timeout=timeout)
+            try:
+                conn.request("GET", models, headers={"Authorization": f"Bearer {self._key}"} if self._key else {})
+                status = conn.getresponse().status
+            except (OSError, http.client.HTTPException):
+                status = None
+            finally:
+                conn.close()
+            if status is not None and status < 500:
+                with self._breaker:
+                    since = self._open_since if self._open_since is not None else time.monotonic()
+                    self._open_since, self._failures = None, 0
+                    t = f"closed: the server answered a probe after {time.monotonic() - since:.1f} s"
+                    self._transitions.append(t)
+                log.info("%s: circuit breaker %s", self.endpoint, t)
+                return
+
     def complete(self, request: dict[str, Any]) -> tuple[Union[Completion, ChatError], list[dict[str, Any]]]:
         """Posts ``request`` with the retry policy: the completion or the last error, and
-        every attempt (``attempt``, ``status``, ``latency_ms``, ``error``, ``retry_in_s``)."""
+        every attempt (``attempt``, ``status``, ``latency_ms``, ``error``, ``retry_in_s``).
+        While the circuit breaker is open: an ``unavailable`` error and no attempt."""
+        with self._breaker:
+            since = self._open_since
+        if since is not None:
+            message = (
+                f"the server is taken as down: {self.config.breaker_failures} calls in a row failed on the "
+                f"transport {time.monotonic() - since:.1f} s ago; failing at once until it answers a probe "
+                "(`http.breaker_failures`, `http.breaker_probe_s`)"
+            )
+            return ChatError("unavailable", message), []
+        result, attempts = self._complete_with_retries(request)
+        self._record(result if isinstance(result, ChatError) else None)
+        return result, attempts
+
+    def _complete_with_retries(
+        self, request: dict[str, Any]
+    ) -> tuple[Union[Completion, ChatError], list[dict[str, Any]]]:
         body = json.dumps(request).encode("utf-8")
         attempts: list[dict[str, Any]] = []
         n = 0

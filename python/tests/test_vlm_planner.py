@@ -37,6 +37,7 @@ import re
 import struct
 import sys
 import threading
+import time
 import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -539,6 +540,63 @@ def test_an_endpoint_that_is_down_is_an_internal_error_naming_it(served: Served)
     msg = e.value.message
     assert msg.startswith(f"planner `vlm`: object: {url}/v1/chat/completions: cannot connect: "), msg
     assert msg.endswith("(after 2 attempts)"), msg
+
+
+def test_a_dead_endpoint_opens_the_breaker_and_a_probe_closes_it(served: Served) -> None:
+    port = free_port()  # nothing listens there yet
+    url = f"http://127.0.0.1:{port}"
+    options = {
+        "http.retries": "0",
+        "http.breaker_failures": "2",
+        "http.breaker_probe_s": "0.05",
+    }
+    client = served.serve("py-breaker", url=url, **options)
+    for _ in range(2):
+        with pytest.raises(RemoteError) as e:
+            client.select(request((40, 30)))
+        assert "cannot connect" in e.value.message, e.value.message
+    # Open: the call is not sent, and says why.
+    with pytest.raises(RemoteError) as e:
+        client.select(request((40, 30)))
+    assert "the server is taken as down: 2 calls in a row" in e.value.message, e.value.message
+
+    class Back(BaseHTTPRequestHandler):
+        def log_message(self, format: str, *args: Any) -> None:
+            pass
+
+        def answer(self, obj: dict[str, Any]) -> None:
+            body = json.dumps(obj).encode()
+            self.send_response(200)
+            self.send_header("Content-Type", "application/json")
+            self.send_header("Content-Length", str(len(body)))
+            self.end_headers()
+            self.wfile.write(body)
+
+        def do_GET(self) -> None:  # noqa: N802
+            self.answer({"object": "list", "data": [{"id": MODEL}]})
+
+        def do_POST(self) -> None:  # noqa: N802
+            self.rfile.read(int(self.headers.get("Content-Length", "0")))
+            message = {"role": "assistant", "content": "There are none."}
+            self.answer({"choices": [{"index": 0, "message": message, "finish_reason": "stop"}]})
+
+    back = ThreadingHTTPServer(("127.0.0.1", port), Back)
+    threading.Thread(target=back.serve_forever, daemon=True).start()
+    try:
+        deadline = time.monotonic() + 20
+        while True:
+            try:
+                answer = client.select(request((40, 30)))
+                break
+            except RemoteError as e:
+                assert "taken as down" in e.message, e.message
+                assert time.monotonic() < deadline, "the probe never closed the breaker"
+                time.sleep(0.05)
+        assert answer.selections[0].none
+        assert answer.transcript[0]["breaker"].startswith("closed: the server answered a probe"), answer.transcript
+    finally:
+        back.shutdown()
+        back.server_close()
 
 
 @pytest.mark.parametrize(("status", "posts"), [(400, 1), (503, 3)])
