@@ -107,11 +107,16 @@ pub fn encode_json<T: Serialize>(msg: &T) -> Vec<u8> {
     serde_json::to_vec(msg).unwrap_or_default()
 }
 
+/// Whether this peer speaks protocol version `v`.
+fn speaks(v: u64) -> bool {
+    (u64::from(MIN_PROTOCOL_VERSION)..=u64::from(PROTOCOL_VERSION)).contains(&v)
+}
+
 fn check_version(value: &serde_json::Value) -> Result<(), CodecError> {
     match value.get("v") {
         None => Err(CodecError::MissingVersion),
         Some(v) => match v.as_u64() {
-            Some(got) if (u64::from(MIN_PROTOCOL_VERSION)..=u64::from(PROTOCOL_VERSION)).contains(&got) => Ok(()),
+            Some(got) if speaks(got) => Ok(()),
             Some(got) => Err(CodecError::UnsupportedVersion { got, min: MIN_PROTOCOL_VERSION, max: PROTOCOL_VERSION }),
             None => Err(CodecError::Schema { field: "v".into(), message: "must be an unsigned integer".into() }),
         },
@@ -160,10 +165,7 @@ fn decode_well_formed<T: DeserializeOwned>(bytes: &[u8]) -> Option<T> {
         v: Option<u64>,
     }
     let v = serde_json::from_slice::<Version>(bytes).ok()?.v?;
-    if !(u64::from(MIN_PROTOCOL_VERSION)..=u64::from(PROTOCOL_VERSION)).contains(&v) {
-        return None;
-    }
-    serde_json::from_slice(bytes).ok()
+    speaks(v).then(|| serde_json::from_slice(bytes).ok()).flatten()
 }
 
 /// Encodes a control header and bulk arrays into one framed message.

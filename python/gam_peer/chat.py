@@ -352,18 +352,18 @@ class ChatClient:
     def _redact(self, text: str) -> str:
         return text.replace(self._key, "<api key>") if self._key else text
 
+    def _connection(self, timeout_s: float) -> http.client.HTTPConnection:
+        """A connection to the endpoint's host (TLS for https://), not yet opened."""
+        if self._https:
+            return http.client.HTTPSConnection(self._host, self._port, timeout=timeout_s, context=self._ssl)
+        return http.client.HTTPConnection(self._host, self._port, timeout=timeout_s)
+
     def _attempt(self, body: bytes) -> tuple[Optional[int], Optional[float], Union[Completion, ChatError]]:
         """One POST: (status, Retry-After seconds, the completion or the error)."""
         headers = {"Content-Type": "application/json", "Accept": "application/json"}
         if self._key:
             headers["Authorization"] = f"Bearer {self._key}"
-        conn: http.client.HTTPConnection
-        if self._https:
-            conn = http.client.HTTPSConnection(
-                self._host, self._port, timeout=self.config.connect_timeout_s, context=self._ssl
-            )
-        else:
-            conn = http.client.HTTPConnection(self._host, self._port, timeout=self.config.connect_timeout_s)
+        conn = self._connection(self.config.connect_timeout_s)
         try:
             try:
                 conn.connect()
@@ -453,11 +453,7 @@ class ChatClient:
         timeout = max(self.config.connect_timeout_s, self.config.breaker_probe_s)
         while True:
             time.sleep(self.config.breaker_probe_s)
-            conn: http.client.HTTPConnection
-            if self._https:
-                conn = http.client.HTTPSConnection(self._host, self._port, timeout=timeout, context=self._ssl)
-            else:
-                conn = http.client.HTTPConnection(self._host, self._port, timeout=timeout)
+            conn = self._connection(timeout)
             try:
                 conn.request("GET", models, headers={"Authorization": f"Bearer {self._key}"} if self._key else {})
                 status = conn.getresponse().status

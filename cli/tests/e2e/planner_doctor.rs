@@ -48,6 +48,11 @@ fn right(r: &SeenRequest) -> Reply {
 }
 
 /// Runs the doctor on `server`: (exit success, stdout + stderr).
+/// A server that answers one image right and refuses two with a 400 saying `message`.
+fn refusing_two_images(message: &'static str) -> ChatServer {
+    ChatServer::start(move |r| if r.images.len() > 1 { Reply::Status(400, message.into()) } else { right(r) }).unwrap()
+}
+
 fn doctor(server: &ChatServer) -> (bool, String) {
     let planner = format!("molmo2={}", server.url());
     let out = gam_output(&["planner", "doctor", "--planner", &planner]);
@@ -83,14 +88,7 @@ fn another_model_name_is_named() {
 
 #[test]
 fn the_images_per_request_limit_is_named() {
-    let server = ChatServer::start(|r| {
-        if r.images.len() > 1 {
-            Reply::Status(400, "At most 1 image(s) may be provided in one request.".into())
-        } else {
-            right(r)
-        }
-    })
-    .unwrap();
+    let server = refusing_two_images("At most 1 image(s) may be provided in one request.");
     let (ok, text) = doctor(&server);
     assert!(!ok && text.contains("ok   one image"), "{text}");
     assert!(text.contains("--limit-mm-per-prompt"), "{text}");
@@ -107,17 +105,8 @@ fn a_missing_key_is_named() {
 
 #[test]
 fn the_context_length_is_named() {
-    let server = ChatServer::start(|r| {
-        if r.images.len() > 1 {
-            Reply::Status(
-                400,
-                "This model's maximum context length is 4096 tokens. However, you requested 9000 tokens.".into(),
-            )
-        } else {
-            right(r)
-        }
-    })
-    .unwrap();
+    let server =
+        refusing_two_images("This model's maximum context length is 4096 tokens. However, you requested 9000 tokens.");
     assert_fails_with(&server, "--max-model-len");
 }
 

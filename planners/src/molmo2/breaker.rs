@@ -47,7 +47,12 @@ struct Inner {
 /// Shared by every clone of one client (one planner, several workers).
 #[derive(Debug, Clone)]
 pub struct Breaker {
-    inner: Arc<Mutex<Inner>>,
+    shared: Arc<Shared>,
+}
+
+#[derive(Debug)]
+struct Shared {
+    inner: Mutex<Inner>,
     /// 0: never opens.
     failures_to_open: u32,
     probe_every: Duration,
@@ -65,45 +70,31 @@ pub enum Admit {
 
 /// What the background probe holds: it stops when the client is gone.
 #[derive(Debug, Clone)]
-pub struct WeakBreaker {
-    inner: std::sync::Weak<Mutex<Inner>>,
-    failures_to_open: u32,
-    probe_every: Duration,
-}
+pub struct WeakBreaker(std::sync::Weak<Shared>);
 
 impl WeakBreaker {
     pub fn upgrade(&self) -> Option<Breaker> {
-        Some(Breaker {
-            inner: self.inner.upgrade()?,
-            failures_to_open: self.failures_to_open,
-            probe_every: self.probe_every,
-        })
+        self.0.upgrade().map(|shared| Breaker { shared })
     }
 }
 
 impl Breaker {
     pub fn new(failures_to_open: u32, probe_every_s: f64) -> Self {
-        Self {
-            inner: Arc::new(Mutex::new(Inner { state: State::Closed { failures: 0 }, unreported: Vec::new() })),
-            failures_to_open,
-            probe_every: Duration::from_secs_f64(probe_every_s.max(1e-3)),
-        }
+        let inner = Mutex::new(Inner { state: State::Closed { failures: 0 }, unreported: Vec::new() });
+        let probe_every = Duration::from_secs_f64(probe_every_s.max(1e-3));
+        Self { shared: Arc::new(Shared { inner, failures_to_open, probe_every }) }
     }
 
     pub fn probe_every(&self) -> Duration {
-        self.probe_every
+        self.shared.probe_every
     }
 
     pub fn downgrade(&self) -> WeakBreaker {
-        WeakBreaker {
-            inner: Arc::downgrade(&self.inner),
-            failures_to_open: self.failures_to_open,
-            probe_every: self.probe_every,
-        }
+        WeakBreaker(Arc::downgrade(&self.shared))
     }
 
     pub fn admit(&self) -> Admit {
-        let Ok(inner) = self.inner.lock() else { return Admit::Go };
+        let Ok(inner) = self.shared.inner.lock() else { return Admit::Go };
         match &inner.state {
             State::Closed { .. } => Admit::Go,
             State::Open { since } => Admit::FailFast { open_for_s: since.elapsed().as_secs_f64() },
@@ -114,7 +105,7 @@ impl Breaker {
     /// transport, `None` when it got an answer (any answer: a 4xx or a bad body says the
     /// server is up). True when this call opened the breaker: the caller starts the probe.
     pub fn record(&self, transport_error: Option<&str>) -> bool {
-        let Ok(mut inner) = self.inner.lock() else { return false };
+        let Ok(mut inner) = self.shared.inner.lock() else { return false };
         let State::Closed { failures } = &mut inner.state else { return false };
         match transport_error {
             None => {
@@ -123,7 +114,7 @@ impl Breaker {
             }
             Some(e) => {
                 *failures += 1;
-                if self.failures_to_open == 0 || *failures < self.failures_to_open {
+                if self.shared.failures_to_open == 0 || *failures < self.shared.failures_to_open {
                     return false;
                 }
                 let failures = *failures;
@@ -138,7 +129,7 @@ impl Breaker {
 
     /// A probe got an answer: closes the breaker.
     pub fn close(&self) {
-        let Ok(mut inner) = self.inner.lock() else { return };
+        let Ok(mut inner) = self.shared.inner.lock() else { return };
         if let State::Open { since, .. } = inner.state {
             inner.state = State::Closed { failures: 0 };
             let t = Transition::Closed { open_for_s: since.elapsed().as_secs_f64() };
@@ -149,12 +140,12 @@ impl Breaker {
 
     /// Whether calls fail at once now.
     pub fn is_open(&self) -> bool {
-        self.inner.lock().map(|i| matches!(i.state, State::Open { .. })).unwrap_or(false)
+        self.shared.inner.lock().map(|i| matches!(i.state, State::Open { .. })).unwrap_or(false)
     }
 
     /// The transitions since the last call, each reported once.
     pub fn take_transitions(&self) -> Vec<Transition> {
-        self.inner.lock().map(|mut i| std::mem::take(&mut i.unreported)).unwrap_or_default()
+        self.shared.inner.lock().map(|mut i| std::mem::take(&mut i.unreported)).unwrap_or_default()
     }
 }
 
