@@ -43,6 +43,11 @@ impl WorldClient {
         self
     }
 
+    /// How long a request waits for its reply.
+    pub fn timeout(&self) -> Duration {
+        self.timeout
+    }
+
     /// Sets how long an execute reply may take (a bridge whose chunks take longer than
     /// the request timeout says so in `robot/info.execute_timeout_s`).
     pub fn with_execute_timeout(mut self, timeout: Option<Duration>) -> Self {

@@ -37,8 +37,12 @@ pub enum StepCause {
     Dropped,
     Unreachable,
     Timeout,
-    /// A component (world, skill, tracker) disappeared.
+    /// The tracker service did not answer its reinit.
     Lost,
+    /// The world (robot or simulator) disappeared or stopped answering during the step.
+    WorldLost,
+    /// The skill server disappeared during the step (its liveliness token went away).
+    SkillLost,
     Internal,
     /// The skill reported success but the evaluator's predicate is false.
     NotAchieved,
@@ -50,7 +54,7 @@ pub enum StepCause {
 
 impl StepCause {
     /// Every cause, in the report's order (the operator page offers them).
-    pub const ALL: [StepCause; 16] = [
+    pub const ALL: [StepCause; 18] = [
         StepCause::PlannerNone,
         StepCause::PlannerFailed,
         StepCause::PlannerUnusable,
@@ -63,6 +67,8 @@ impl StepCause {
         StepCause::Unreachable,
         StepCause::Timeout,
         StepCause::Lost,
+        StepCause::WorldLost,
+        StepCause::SkillLost,
         StepCause::Internal,
         StepCause::NotAchieved,
         StepCause::WrongOrder,
@@ -83,6 +89,8 @@ impl StepCause {
             StepCause::Unreachable => "unreachable",
             StepCause::Timeout => "timeout",
             StepCause::Lost => "lost",
+            StepCause::WorldLost => "world-lost",
+            StepCause::SkillLost => "skill-lost",
             StepCause::Internal => "internal",
             StepCause::NotAchieved => "not-achieved",
             StepCause::WrongOrder => "wrong-order",
@@ -140,4 +148,32 @@ pub struct EpisodeLine {
     pub sim_time_s: f64,
     /// The episode's record directory, relative to the run directory.
     pub record: Option<String>,
+}
+
+/// A component whose loss ended an episode, which must come back before the next one.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LostComponent {
+    World,
+    Skill,
+}
+
+impl LostComponent {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            LostComponent::World => "world",
+            LostComponent::Skill => "skill",
+        }
+    }
+}
+
+impl EpisodeLine {
+    /// The component whose loss ended this episode (a step with cause `world-lost` or
+    /// `skill-lost`), if any.
+    pub fn lost_component(&self) -> Option<LostComponent> {
+        self.steps.iter().find_map(|s| match s.cause {
+            Some(StepCause::WorldLost) => Some(LostComponent::World),
+            Some(StepCause::SkillLost) => Some(LostComponent::Skill),
+            _ => None,
+        })
+    }
 }

@@ -171,7 +171,14 @@ pub async fn run_episode(trial: &Trial, c: &mut Components, trace: &mut dyn Trac
         }
     }
     stream.subscribe(Box::new(TraceLines { trace: &mut *trace, planner: c.planner.name() }));
-    let result = run_episode_in(trial, c, &episode_id, &mut stream).await;
+    let mut scored = Scored::default();
+    let result = match run_episode_in(trial, c, &episode_id, &mut stream, &mut scored).await {
+        Err(e) if world_lost(&c.world, &e).await => {
+            stream.emit(EpisodeEvent::Notice(format!("the world is lost: {e}")));
+            Ok(scored.lost_line(trial, c, StepCause::WorldLost))
+        }
+        other => other,
+    };
     // The recording is finished whatever happened, so that what was logged is kept.
     let (mut memory, reports) = stream.finish();
     if let Some(done) = reports.into_iter().next().filter(|_| recording) {
@@ -191,11 +198,69 @@ pub async fn run_episode(trial: &Trial, c: &mut Components, trace: &mut dyn Trac
     Ok(EpisodeRun { line, memory })
 }
 
+/// How long the executor waits for a component's liveliness token after a failed
+/// request before it takes the component as lost.
+const ALIVE_PROBE: Duration = Duration::from_secs(1);
+
+/// Whether `error` ended the episode because the world is gone: it did not answer in
+/// time, or its liveliness token is no longer there.
+async fn world_lost(world: &WorldClient, error: &EpisodeError) -> bool {
+    match error {
+        EpisodeError::World(bus::BusError::NoReply { .. } | bus::BusError::NotAlive { .. }) => true,
+        EpisodeError::Recording(_) => false,
+        _ => world.wait_alive(ALIVE_PROBE).await.is_err(),
+    }
+}
+
+/// What an episode has scored so far: enough to write its line when a component is
+/// lost mid-way.
+#[derive(Debug, Default)]
+struct Scored {
+    lines: Vec<StepLine>,
+    /// Skill goals sent for the step in progress.
+    attempts: u32,
+    /// The last simulated time the world told.
+    stamp_s: f64,
+}
+
+impl Scored {
+    /// The episode's line when `cause` ended it: the scored steps as they are, the step
+    /// in progress with `cause`, every later one skipped.
+    fn lost_line(mut self, trial: &Trial, c: &Components, cause: StepCause) -> EpisodeLine {
+        let all: Vec<String> =
+            trial.steps.iter().flat_map(|s| (0..s.scored_count()).map(|k| scored_id(s, k))).collect();
+        let mut lost = false;
+        for id in all.into_iter().skip(self.lines.len()) {
+            let (cause, attempts) = if lost { (StepCause::Skipped, 0) } else { (cause, self.attempts) };
+            lost = true;
+            self.lines.push(StepLine { id, completed: false, cause: Some(cause), attempts, placement: None });
+        }
+        episode_line(trial, c, self.lines, self.stamp_s)
+    }
+}
+
+fn episode_line(trial: &Trial, c: &Components, steps: Vec<StepLine>, sim_time_s: f64) -> EpisodeLine {
+    EpisodeLine {
+        v: EPISODE_LINE_VERSION,
+        task: trial.task.clone(),
+        variant: trial.variant,
+        trial: trial.trial,
+        seed: trial.seed,
+        planner: c.planner.name(),
+        grounder: c.grounder_name.clone(),
+        tracker: c.tracker.clone(),
+        steps,
+        sim_time_s,
+        record: None,
+    }
+}
+
 async fn run_episode_in(
     trial: &Trial,
     c: &mut Components,
     episode_id: &str,
     stream: &mut EpisodeStream<'_>,
+    scored: &mut Scored,
 ) -> Result<EpisodeLine, EpisodeError> {
     let episode_id = episode_id.to_owned();
     // A world that cannot reset itself (a real robot) has the scene set up by the
@@ -206,6 +271,7 @@ async fn run_episode_in(
         c.evaluator.set_up(&c.world, trial, &episode_id).await.map_err(|e| EpisodeError::Evaluator(e.to_string()))?;
     }
     let start_state = c.world.state().await?;
+    scored.stamp_s = start_state.stamp_s;
     stream.emit(EpisodeEvent::State(start_state.clone()));
     let with_instance = wants_instance_ids(c);
     let frame = c.world.frame(with_instance).await?;
@@ -221,14 +287,13 @@ async fn run_episode_in(
     }
     apply_events(c, trial, &episode_id, &EventTime::AfterStart, stream, "start").await?;
     let objects = trial.object_descriptions();
-    let mut lines: Vec<StepLine> = Vec::new();
     let mut done_steps: Vec<(String, bool)> = Vec::new();
     let mut aborted = false;
     for step in &trial.steps {
         let deps_ok = step.depends_on.iter().all(|d| done_steps.iter().any(|(id, ok)| id == d && *ok));
         if aborted || !deps_ok {
             for k in 0..step.scored_count() {
-                lines.push(StepLine {
+                scored.lines.push(StepLine {
                     id: scored_id(step, k),
                     completed: false,
                     cause: Some(StepCause::Skipped),
@@ -259,7 +324,10 @@ async fn run_episode_in(
                 log_label(stream, &id, v.label.as_ref());
                 (v.completed, v.cause.or(Some(StepCause::PlannerNone)), 0)
             } else {
-                let r = run_step(trial, step, &id, k, c, stream, &objects).await?;
+                scored.attempts = 0;
+                let r =
+                    run_step(StepAt { trial, step, id: &id, iteration: k }, c, stream, &objects, &mut scored.attempts)
+                        .await?;
                 if r.1 == Some(StepCause::PlannerNone) && step.repeat_max.is_some() {
                     planner_said_none = true;
                 }
@@ -273,6 +341,7 @@ async fn run_episode_in(
                 attempts,
             });
             let state = c.world.state().await?;
+            scored.stamp_s = state.stamp_s;
             let frame = c.world.frame(with_instance).await?;
             stream.emit(EpisodeEvent::Keyframe {
                 label: gam_memory::labels::step_end(&id),
@@ -289,14 +358,14 @@ async fn run_episode_in(
             } else {
                 None
             };
-            lines.push(StepLine {
+            scored.lines.push(StepLine {
                 id,
                 completed,
                 cause: if completed { None } else { cause.or(Some(StepCause::NotAchieved)) },
                 attempts,
                 placement,
             });
-            if cause == Some(StepCause::Lost) {
+            if matches!(cause, Some(StepCause::Lost | StepCause::SkillLost)) {
                 aborted = true;
             }
         }
@@ -305,20 +374,8 @@ async fn run_episode_in(
         }
         done_steps.push((step.id.clone(), all_ok));
     }
-    let sim_time_s = c.world.state().await.map(|s| s.stamp_s).unwrap_or(0.0);
-    Ok(EpisodeLine {
-        v: EPISODE_LINE_VERSION,
-        task: trial.task.clone(),
-        variant: trial.variant,
-        trial: trial.trial,
-        seed: trial.seed,
-        planner: c.planner.name(),
-        grounder: c.grounder_name.clone(),
-        tracker: c.tracker.clone(),
-        steps: lines,
-        sim_time_s,
-        record: None,
-    })
+    let sim_time_s = c.world.state().await?.stamp_s;
+    Ok(episode_line(trial, c, std::mem::take(&mut scored.lines), sim_time_s))
 }
 
 /// Whether frames must carry instance ids: for a simulator-only planner, or for the
@@ -385,19 +442,27 @@ fn scored_id(step: &Step, k: u32) -> String {
 }
 
 /// One scored step: select, reinit, skill (with retries), evaluate.
-async fn run_step(
-    trial: &Trial,
-    step: &Step,
-    id: &str,
+/// The scored step `run_step` runs: `iteration` of `step` of `trial`, scored as `id`.
+struct StepAt<'a> {
+    trial: &'a Trial,
+    step: &'a Step,
+    id: &'a str,
     iteration: u32,
+}
+
+async fn run_step(
+    at: StepAt<'_>,
     c: &mut Components,
     stream: &mut EpisodeStream<'_>,
     objects: &[ObjectDescription],
+    sent: &mut u32,
 ) -> Result<(bool, Option<StepCause>, u32), EpisodeError> {
+    let StepAt { trial, step, id, iteration } = at;
     let mut attempts = 0;
     let mut last_cause = None;
     while attempts < step.attempts {
         attempts += 1;
+        *sent = attempts;
         stream.emit(EpisodeEvent::StepStarted {
             step: id.into(),
             attempt: attempts,
@@ -486,7 +551,9 @@ async fn run_step(
             points: points.clone(),
         };
         let key = c.world.keys().tracker_reinit(&c.tracker);
-        match bus::query_json::<_, TrackerAck>(c.world.session(), &key, &reinit, Duration::from_secs(10)).await {
+        // The tracker is asked within the same request timeout as the world.
+        let timeout = c.world.timeout();
+        match bus::query_json::<_, TrackerAck>(c.world.session(), &key, &reinit, timeout).await {
             Ok(ack) => stream.log(Entry::TrackerReinit {
                 step: id.into(),
                 tracker: ack.tracker,
@@ -495,15 +562,15 @@ async fn run_step(
             }),
             Err(e) => {
                 stream.note(format!("tracker reinit failed on {id}: {e}"));
-                return Ok((
-                    false,
-                    Some(if matches!(e, bus::BusError::NoReply { .. }) {
-                        StepCause::Lost
-                    } else {
-                        StepCause::Internal
-                    }),
-                    attempts,
-                ));
+                let cause = match e {
+                    // The skill's own tracker goes with the skill.
+                    bus::BusError::NoReply { .. } if c.skill.wait_alive(ALIVE_PROBE).await.is_err() => {
+                        StepCause::SkillLost
+                    }
+                    bus::BusError::NoReply { .. } => StepCause::Lost,
+                    _ => StepCause::Internal,
+                };
+                return Ok((false, Some(cause), attempts));
             }
         }
         let goal = SkillGoal {
@@ -558,7 +625,10 @@ async fn run_step(
         };
         let result = match result {
             Ok(r) => r,
-            Err(SkillError::Lost { .. }) => return Ok((false, Some(StepCause::Lost), attempts)),
+            Err(e @ SkillError::Lost { .. }) => {
+                stream.note(format!("on {id}: {e}"));
+                return Ok((false, Some(StepCause::SkillLost), attempts));
+            }
             Err(e) => {
                 stream.note(format!("skill goal failed on {id}: {e}"));
                 last_cause = Some(StepCause::Internal);

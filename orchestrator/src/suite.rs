@@ -8,11 +8,14 @@
 use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::Arc;
+use std::time::Duration;
 
+use gam_bus::skill::SkillClient;
+use gam_bus::world::WorldClient;
 use gam_scenarios::{Scenario, Variant};
 use tracing::Instrument as _;
 
-use crate::episode::EpisodeLine;
+use crate::episode::{EpisodeLine, LostComponent};
 use crate::executor::{run_episode, Components, EpisodeError, Trace};
 use crate::report::{self, Report, ReportError, RunMeta};
 use crate::run_dir::{RunDir, RunDirError, RunWriter};
@@ -90,6 +93,19 @@ pub enum SuiteError {
     /// The run directory could not be written.
     #[error(transparent)]
     RunDir(#[from] RunDirError),
+    /// A component was lost during an episode and did not come back: that episode's line
+    /// is not written, so `--resume` runs it again.
+    #[error("worker {worker}: the {component} was lost in episode {episode} and did not come back: {message}")]
+    ComponentLost {
+        /// The worker.
+        worker: usize,
+        /// `world` or `skill`.
+        component: &'static str,
+        /// The episode it was lost in.
+        episode: String,
+        /// Why it is taken as gone.
+        message: String,
+    },
     /// A worker's task ended without reporting (it panicked).
     #[error("worker {worker} died: {message}")]
     WorkerDied {
@@ -108,8 +124,52 @@ pub fn planned_id(scenarios: &[Scenario], p: &PlannedEpisode) -> String {
 /// Makes a worker's trace (its lines carry the worker's id).
 pub type TraceFactory = dyn Fn(usize) -> Box<dyn Trace> + Send + Sync;
 
+/// Brings a worker's lost world or skill back before the worker's next episode.
+#[async_trait::async_trait]
+pub trait Recovery: Send + Sync {
+    /// Called when an episode of worker `worker` ended because `lost` disappeared;
+    /// `Ok` once it serves again under the worker's keys (the worker goes on), `Err`
+    /// saying why not (the suite stops, every finished episode written).
+    async fn recover(
+        &self,
+        worker: usize,
+        lost: LostComponent,
+        world: &WorldClient,
+        skill: &SkillClient,
+    ) -> Result<(), String>;
+}
+
+/// Waits a bounded time for the world and the skill to be alive again: someone else (a
+/// supervisor, a person) restarts them.
+#[derive(Debug, Clone, Copy)]
+pub struct WaitForReturn {
+    /// How long to wait for each.
+    pub wait: Duration,
+}
+
+#[async_trait::async_trait]
+impl Recovery for WaitForReturn {
+    async fn recover(
+        &self,
+        worker: usize,
+        lost: LostComponent,
+        world: &WorldClient,
+        skill: &SkillClient,
+    ) -> Result<(), String> {
+        tracing::warn!(
+            worker,
+            component = lost.as_str(),
+            wait_s = self.wait.as_secs_f64(),
+            "waiting for it to come back"
+        );
+        world.wait_alive(self.wait).await.map_err(|e| format!("the world: {e}"))?;
+        skill.wait_alive(self.wait).await.map_err(|e| format!("the skill: {e}"))?;
+        tracing::info!(worker, component = lost.as_str(), "back; the next episode runs");
+        Ok(())
+    }
+}
+
 /// A suite to run.
-#[derive(Debug)]
 pub struct SuiteRun<'a> {
     /// The scenarios the plan indexes.
     pub scenarios: Arc<[Scenario]>,
@@ -119,6 +179,14 @@ pub struct SuiteRun<'a> {
     pub seed: u64,
     /// Episodes already finished (an eval being resumed), by episode id: kept, not run.
     pub done: BTreeMap<String, EpisodeLine>,
+    /// What brings a lost world or skill back.
+    pub recovery: Arc<dyn Recovery>,
+}
+
+impl std::fmt::Debug for SuiteRun<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SuiteRun").field("episodes", &self.plan.len()).field("seed", &self.seed).finish()
+    }
 }
 
 enum WorkerReport {
@@ -130,6 +198,9 @@ enum WorkerReport {
 /// Runs the episodes of `run.plan` not in `run.done` on the workers (one set of
 /// components each, at most one episode at a time each; episodes are handed out in plan
 /// order), saving each episode's memory and appending its line to `out` as it finishes.
+/// An episode that lost its world or skill is written with that cause; before the
+/// worker's next episode `run.recovery` brings the component back, and when it cannot,
+/// the suite stops as on an error, without that episode's line (a resume runs it again).
 /// On the first error no new episode starts; the ones running finish and are written,
 /// and the error is returned. Returns the lines in plan order, and the workers'
 /// components.
@@ -140,7 +211,7 @@ pub async fn run_suite(
     make_trace: &TraceFactory,
     progress: &mut dyn Progress,
 ) -> Result<(Vec<EpisodeLine>, Vec<Components>), SuiteError> {
-    let SuiteRun { scenarios, plan, seed, mut done } = run;
+    let SuiteRun { scenarios, plan, seed, mut done, recovery } = run;
     let ids: Vec<String> = plan.iter().map(|p| planned_id(&scenarios, p)).collect();
     for line in ids.iter().filter_map(|id| done.get(id)) {
         progress.finished(None, line);
@@ -152,8 +223,8 @@ pub async fn run_suite(
     let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel::<WorkerReport>();
     let mut handles = Vec::with_capacity(workers.len());
     for (worker, mut c) in workers.into_iter().enumerate() {
-        let (scenarios, plan, todo, next, stop, tx) =
-            (scenarios.clone(), plan.clone(), todo.clone(), next.clone(), stop.clone(), tx.clone());
+        let (scenarios, plan, todo, next, stop, tx, recovery) =
+            (scenarios.clone(), plan.clone(), todo.clone(), next.clone(), stop.clone(), tx.clone(), recovery.clone());
         let dir = out.dir().clone();
         let mut trace = make_trace(worker);
         let task = async move {
@@ -165,8 +236,21 @@ pub async fn run_suite(
                 let Some(&index) = todo.get(n) else { break };
                 let _ = tx.send(WorkerReport::Started { worker, index });
                 let p = plan[index];
-                let result = run_one(&scenarios[p.scenario], &p, seed, &mut c, &dir, trace.as_mut(), worker).await;
+                let mut result = run_one(&scenarios[p.scenario], &p, seed, &mut c, &dir, trace.as_mut(), worker).await;
+                let lost = result.as_ref().ok().and_then(EpisodeLine::lost_component);
+                // Brought back only when there is another episode to run.
+                let more = next.load(Ordering::SeqCst) < todo.len() && !stop.load(Ordering::SeqCst);
+                if let Some(lost) = lost.filter(|_| more) {
+                    if let Err(message) = recovery.recover(worker, lost, &c.world, &c.skill).await {
+                        let episode = planned_id(&scenarios, &p);
+                        result = Err(SuiteError::ComponentLost { worker, component: lost.as_str(), episode, message });
+                    }
+                }
+                let stopped = result.is_err();
                 let _ = tx.send(WorkerReport::Done { worker, index, result });
+                if stopped {
+                    break;
+                }
             }
             let _ = tx.send(WorkerReport::Idle { worker });
             c

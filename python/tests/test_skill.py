@@ -552,7 +552,7 @@ def test_a_killed_python_skill_is_lost_to_the_rust_executor_within_a_second(proc
     assert ev.returncode == 0, log_text[-3000:]
     ((_, _, _, steps),) = steps_of(out_dir)
     by_id = {s["id"]: s for s in steps}
-    assert by_id["restore_blue"]["cause"] == "lost", steps
+    assert by_id["restore_blue"]["cause"] == "skill-lost", steps
     assert by_id["restore_red"]["completed"], steps
     msg = f"the eval noticed the killed skill {noticed:.3f} s after the kill (exit after {exited:.3f} s)"
     log.warning(msg)

@@ -424,7 +424,8 @@ pub(crate) fn eval_with(
             workers(run, &specs, n_workers, RunDirs { out: Some(out), record: args.record.then_some(out) }, standin)
                 .await?;
         let mut progress = Bar::new(plan.len(), workers.len());
-        let suite_run = SuiteRun { scenarios: scenarios_arc, plan: &plan, seed: args.seed, done };
+        let recovery = hosted.recovery(run);
+        let suite_run = SuiteRun { scenarios: scenarios_arc, plan: &plan, seed: args.seed, done, recovery };
         let result = suite::run_suite(suite_run, workers, &mut writer, &|_| Box::new(Quiet), &mut progress).await;
         progress.bar.finish_and_clear();
         hosted.close().await?;

@@ -294,7 +294,7 @@ pub fn bench_soak(args: BenchSoakArgs) -> Result<()> {
             for line in text.lines() {
                 let v: serde_json::Value = serde_json::from_str(line).context("an episodes.jsonl line")?;
                 for step in v["steps"].as_array().into_iter().flatten() {
-                    if let Some(cause @ ("internal" | "lost")) = step["cause"].as_str() {
+                    if let Some(cause @ ("internal" | "lost" | "world-lost" | "skill-lost")) = step["cause"].as_str() {
                         errors.push(format!(
                             "round {round}: {} {} trial {}: {cause}",
                             v["task"], v["variant"], v["trial"]

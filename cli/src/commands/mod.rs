@@ -11,6 +11,7 @@ pub mod operator_web;
 pub mod planner;
 pub mod robot;
 pub mod serve;
+pub mod supervise;
 pub mod workers;
 
 /// A multi-threaded tokio runtime (zenoh needs one).

@@ -40,6 +40,22 @@ pub struct WorldArgs {
     /// divided by this factor (1: real time); as fast as possible without it.
     #[arg(long, value_name = "FACTOR")]
     pub real_time_factor: Option<f64>,
+    /// Started by `gam eval --isolate`: also stop when stdin closes.
+    #[arg(long, hide = true)]
+    pub supervised: bool,
+}
+
+/// Waits for Ctrl-C, or with `supervised` for stdin to close (the supervising eval is gone).
+async fn until_stopped(supervised: bool) -> Result<()> {
+    if supervised {
+        tokio::select! {
+            stop = tokio::signal::ctrl_c() => stop.context("waiting for Ctrl-C")?,
+            () = super::supervise::supervisor_gone() => tracing::info!("stdin closed: the supervisor is gone; stopping"),
+        }
+    } else {
+        tokio::signal::ctrl_c().await.context("waiting for Ctrl-C")?;
+    }
+    Ok(())
 }
 
 pub fn world(args: WorldArgs) -> Result<()> {
@@ -69,7 +85,7 @@ pub fn world(args: WorldArgs) -> Result<()> {
         };
         let server = WorldServer::start_with(&session, World::new(config), keys, options).await?;
         tracing::info!(listen = ?bus_config.listen, connect = ?bus_config.connect, "gam world ready; Ctrl-C stops it");
-        tokio::signal::ctrl_c().await.context("waiting for Ctrl-C")?;
+        until_stopped(args.supervised).await?;
         server.shutdown();
         session.close().await.map_err(|e| anyhow::anyhow!("closing the session: {e}"))?;
         Ok(())
@@ -218,6 +234,9 @@ pub struct SkillArgs {
     pub bus: BusArgs,
     #[command(flatten)]
     pub components: SkillComponents,
+    /// Started by `gam eval --isolate`: also stop when stdin closes.
+    #[arg(long, hide = true)]
+    pub supervised: bool,
 }
 
 pub fn skill(args: SkillArgs) -> Result<()> {
@@ -230,7 +249,7 @@ pub fn skill(args: SkillArgs) -> Result<()> {
         let session = bus::open(&bus_config).await.context("opening the zenoh session")?;
         let (server, service) = start_gam_skill(&session, &keys, &args.components).await?;
         tracing::info!(listen = ?bus_config.listen, connect = ?bus_config.connect, "gam skill ready; Ctrl-C stops it");
-        tokio::signal::ctrl_c().await.context("waiting for Ctrl-C")?;
+        until_stopped(args.supervised).await?;
         drop(server);
         drop(service);
         session.close().await.map_err(|e| anyhow::anyhow!("closing the session: {e}"))?;

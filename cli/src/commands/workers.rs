@@ -17,8 +17,11 @@ use gam_rerun::{Recorder, RecordingTarget, RECORDING_FILE};
 use gam_sim::server::WorldServer;
 use gam_sim::world::{World, WorldConfig};
 
+use gam_orchestrator::suite::{Recovery, WaitForReturn};
+
 use super::operator_web::WebOperator;
 use super::serve::SkillComponents;
+use super::supervise::{free_loopback_port, Supervisor};
 
 /// Options shared by `run` and `eval`.
 #[derive(Debug, Clone, clap::Args)]
@@ -48,11 +51,39 @@ pub struct RunOptions {
     /// picks a free one, printed at start).
     #[arg(long, value_name = "ADDR", default_value = "127.0.0.1:8088")]
     pub http: String,
+    /// Run each embedded world and skill as its own child process (`gam serve world`,
+    /// `gam serve skill`; logs in `<out>/logs/`), restarted when one dies: the episode it
+    /// died in ends `world-lost` or `skill-lost` and the eval goes on.
+    #[arg(long, conflicts_with = "external")]
+    pub isolate: bool,
+    /// How long a worker waits for a lost world or skill to be alive again before the
+    /// eval stops (every finished episode written; `--resume` goes on).
+    #[arg(long, value_name = "S", default_value_t = 30.0, value_parser = positive_s)]
+    pub lost_wait_s: f64,
+    /// How long one request to the world (state, frame, reset, truth) or to the tracker
+    /// may take before the component is taken as lost; executes wait for
+    /// `robot/info.execute_timeout_s` when the world gives a longer one.
+    #[arg(long, value_name = "S", default_value_t = 10.0, value_parser = positive_s)]
+    pub request_timeout_s: f64,
+    /// A standard zenoh JSON5 config file for the eval's session (TLS, access control);
+    /// `--connect` endpoints are added to it.
+    #[arg(long = "zenoh-config", value_name = "FILE")]
+    pub zenoh_config: Option<std::path::PathBuf>,
+}
+
+fn positive_s(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if v.is_finite() && v > 0.0 => Ok(v),
+        Ok(v) => Err(format!("must be a number of seconds > 0, got {v}")),
+        Err(e) => Err(format!("`{s}`: {e}")),
+    }
 }
 
 /// What the eval process hosts and holds open while it runs: the embedded worlds and
 /// skills, and every session.
 pub(crate) struct Hosted {
+    /// The children of `--isolate`.
+    supervisor: Option<std::sync::Arc<Supervisor>>,
     _worlds: Vec<WorldServer>,
     _skills: Vec<(gam_bus::skill::SkillServer, Option<gam_bus::tracker::TrackerServer>)>,
     served: Vec<tokio::task::JoinHandle<Result<(), gam_planners::PlannerError>>>,
@@ -72,9 +103,21 @@ pub struct Standin {
 }
 
 impl Hosted {
+    /// What brings a worker's lost world or skill back: the supervisor of `--isolate`
+    /// restarts it; otherwise the eval waits for it (someone else restarts it).
+    pub(crate) fn recovery(&self, opts: &RunOptions) -> std::sync::Arc<dyn Recovery> {
+        match &self.supervisor {
+            Some(s) => s.clone(),
+            None => std::sync::Arc::new(WaitForReturn { wait: std::time::Duration::from_secs_f64(opts.lost_wait_s) }),
+        }
+    }
+
     pub(crate) async fn close(self) -> Result<()> {
         for task in self.served {
             task.abort();
+        }
+        if let Some(s) = &self.supervisor {
+            s.stop().await;
         }
         for s in self.sessions {
             s.close().await.map_err(|e| anyhow::anyhow!("closing the zenoh session: {e}"))?;
@@ -204,7 +247,9 @@ pub(crate) async fn workers(
     if let Some(url) = &opts.rerun_connect {
         gam_rerun::check_viewer(url)?;
     }
-    let mut hosted = Hosted { _worlds: Vec::new(), _skills: Vec::new(), served: Vec::new(), sessions: Vec::new() };
+    let mut hosted =
+        Hosted { supervisor: None, _worlds: Vec::new(), _skills: Vec::new(), served: Vec::new(), sessions: Vec::new() };
+    let config_file = opts.zenoh_config.clone();
     let mut groups: Vec<(zenoh::Session, KeySpace)> = Vec::with_capacity(n);
     if opts.external {
         let specs = if specs.is_empty() {
@@ -213,20 +258,42 @@ pub(crate) async fn workers(
             specs.to_vec()
         };
         for spec in specs.iter().take(n) {
-            let session = bus::open(&BusConfig { connect: spec.connect.clone(), ..BusConfig::default() })
-                .await
-                .with_context(|| format!("opening the zenoh session of worker namespace {}", spec.namespace))?;
+            let session = bus::open(&BusConfig {
+                connect: spec.connect.clone(),
+                config_file: config_file.clone(),
+                ..BusConfig::default()
+            })
+            .await
+            .with_context(|| format!("opening the zenoh session of worker namespace {}", spec.namespace))?;
             hosted.sessions.push(session.clone());
             groups.push((session, KeySpace::new(&spec.namespace)?));
         }
     } else {
-        let session = bus::open(&BusConfig { connect: opts.connect.clone(), ..BusConfig::default() }).await?;
+        let mut config = BusConfig { connect: opts.connect.clone(), config_file, ..BusConfig::default() };
+        let eval_endpoint = match opts.isolate {
+            true => Some(format!("tcp/127.0.0.1:{}", free_loopback_port()?)),
+            false => None,
+        };
+        if let Some(e) = &eval_endpoint {
+            config.listen = vec![e.clone()];
+        }
+        let session = bus::open(&config).await?;
         hosted.sessions.push(session.clone());
-        for k in 0..n {
-            let ns = if n == 1 { opts.namespace.clone() } else { format!("{}/w{k}", opts.namespace) };
-            let keys = KeySpace::new(&ns)?;
-            hosted._worlds.push(WorldServer::start(&session, World::new(WorldConfig::panda()?), keys.clone()).await?);
-            hosted._skills.push(super::serve::start_gam_skill(&session, &keys, &opts.skill).await?);
+        let namespaces: Vec<String> =
+            (0..n).map(|k| if n == 1 { opts.namespace.clone() } else { format!("{}/w{k}", opts.namespace) }).collect();
+        if let Some(endpoint) = &eval_endpoint {
+            let logs = dirs.out.map(|d| d.join("logs"));
+            let wait = std::time::Duration::from_secs_f64(opts.lost_wait_s);
+            let sup = Supervisor::start(&namespaces, endpoint, &opts.connect, &opts.skill, logs.as_deref(), wait)?;
+            hosted.supervisor = Some(std::sync::Arc::new(sup));
+        }
+        for ns in &namespaces {
+            let keys = KeySpace::new(ns)?;
+            if eval_endpoint.is_none() {
+                let world = World::new(WorldConfig::panda()?);
+                hosted._worlds.push(WorldServer::start(&session, world, keys.clone()).await?);
+                hosted._skills.push(super::serve::start_gam_skill(&session, &keys, &opts.skill).await?);
+            }
             if let Some(st) = standin {
                 let env = PlannerEnv {
                     world: WorldClient::new(session.clone(), keys.clone(), gam_core::wire::DEFAULT_CAMERA),
@@ -262,7 +329,8 @@ async fn components(
 ) -> Result<Components> {
     let record_dir = dirs.record;
     let ns = keys.namespace().to_owned();
-    let world = WorldClient::new(session.clone(), keys.clone(), gam_core::wire::DEFAULT_CAMERA);
+    let world = WorldClient::new(session.clone(), keys.clone(), gam_core::wire::DEFAULT_CAMERA)
+        .with_timeout(std::time::Duration::from_secs_f64(opts.request_timeout_s));
     world
         .wait_alive(std::time::Duration::from_secs(30))
         .await
