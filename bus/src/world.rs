@@ -30,11 +30,49 @@ pub struct WorldClient {
     /// How long an execute reply may take (`robot/info.execute_timeout_s`); `timeout`
     /// when `None`.
     execute_timeout: Option<Duration>,
+    /// The controller id its executes carry (the world's lease); anonymous when `None`.
+    controller: Option<String>,
 }
 
 impl WorldClient {
     pub fn new(session: Session, keys: KeySpace, camera: &str) -> Self {
-        Self { session, keys, camera: camera.to_owned(), timeout: DEFAULT_TIMEOUT, execute_timeout: None }
+        Self {
+            session,
+            keys,
+            camera: camera.to_owned(),
+            timeout: DEFAULT_TIMEOUT,
+            execute_timeout: None,
+            controller: None,
+        }
+    }
+
+    /// Executes as controller `id` (they then take and hold the world's exclusive lease
+    /// on the arm while a liveliness token [`Self::declare_controller`] lives).
+    pub fn with_controller(mut self, id: Option<String>) -> Self {
+        self.controller = id;
+        self
+    }
+
+    /// The controller id its executes carry.
+    pub fn controller(&self) -> Option<&str> {
+        self.controller.as_deref()
+    }
+
+    /// Declares this client's controller liveliness token
+    /// `<ns>/alive/controller/<id>/<session zid>`: the world's lease held by `id` ends
+    /// when every token under `<ns>/alive/controller/<id>` is gone. `Ok(None)` for
+    /// an anonymous client.
+    pub async fn declare_controller(&self) -> Result<Option<zenoh::liveliness::LivelinessToken>, BusError> {
+        let Some(id) = &self.controller else { return Ok(None) };
+        if !gam_core::keys::valid_controller_id(id) {
+            return Err(BusError::Config {
+                key: "controller".into(),
+                message: format!("`{id}` is not one key chunk (no `/`, `*`, `$`, `?`, `#` or spaces)"),
+            });
+        }
+        // One key per session: the eval and its skill may act as one controller.
+        let key = format!("{}/{}", self.keys.alive_controller(id), self.session.zid());
+        bus::declare_alive(&self.session, &key).await.map(Some)
     }
 
     /// Sets how long a request may wait for its reply.
@@ -146,7 +184,8 @@ impl WorldClient {
 
     /// Runs a chunk and returns the state after it.
     pub async fn execute(&self, targets: &[ActionTarget]) -> Result<ExecuteReply, BusError> {
-        let req = ExecuteRequest { v: PROTOCOL_VERSION, targets: targets.to_vec() };
+        let req =
+            ExecuteRequest { v: PROTOCOL_VERSION, targets: targets.to_vec(), controller: self.controller.clone() };
         let timeout = self.execute_timeout.unwrap_or(self.timeout);
         bus::query_json(&self.session, &self.keys.robot_execute(), &req, timeout).await
     }

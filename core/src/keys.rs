@@ -122,6 +122,20 @@ impl KeySpace {
     pub fn alive(&self, component: &str) -> String {
         format!("{}/alive/{component}", self.ns)
     }
+    /// The liveliness token of controller `id` (who sends `robot/execute` under a lease).
+    pub fn alive_controller(&self, id: &str) -> String {
+        format!("{}/alive/controller/{id}", self.ns)
+    }
+    /// Every controller's liveliness token: `<ns>/alive/controller/*`.
+    pub fn alive_controllers(&self) -> String {
+        format!("{}/alive/controller/*", self.ns)
+    }
+}
+
+/// Whether `id` can name a controller: one key chunk (non-empty; no `/`, `*`, `$`, `?`,
+/// `#` or whitespace).
+pub fn valid_controller_id(id: &str) -> bool {
+    check_chunk(id)
 }
 
 #[cfg(test)]

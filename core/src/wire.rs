@@ -115,6 +115,11 @@ pub struct ActionTarget {
 pub struct ExecuteRequest {
     pub v: u32,
     pub targets: Vec<ActionTarget>,
+    /// Who sends it: a controller that holds (or takes) the world's exclusive lease on the
+    /// arm while its liveliness token `<ns>/alive/controller/<id>` lives. Absent: an
+    /// anonymous execute, refused `busy` while another controller holds the lease.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub controller: Option<String>,
 }
 
 /// The state after a chunk has executed.

@@ -156,6 +156,7 @@ fn rust_execute_request() -> ExecuteRequest {
                 gripper_width_m: 0.0,
             },
         ],
+        controller: None,
     }
 }
 
@@ -171,6 +172,7 @@ fn python_execute_request() -> ExecuteRequest {
                 ActionTarget { q_rad: q, gripper_width_m: 0.04 * k as f64 }
             })
             .collect(),
+        controller: None,
     }
 }
 

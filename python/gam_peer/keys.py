@@ -132,6 +132,12 @@ class KeySpace:
         return f"{self.planner_prefix(name)}/select"
 
     # Liveliness
+    def alive_controller(self, controller: str) -> str:
+        """The liveliness token of controller ``controller`` (the world's lease)."""
+        if not valid_chunk(controller):
+            raise ValueError(f"controller `{controller}` is not one key chunk (no `/`, wildcards or spaces)")
+        return self._key(f"alive/controller/{controller}")
+
     def alive(self, component: str) -> str:
         """The liveliness token of a component: ``world``, ``skill/gam``, ``planner/py``."""
         if not all(valid_chunk(c) for c in component.split("/")):

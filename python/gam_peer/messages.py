@@ -249,6 +249,8 @@ class ActionTarget(WireMessage):
 class ExecuteRequest(WireMessage):
     v: int = wire(default=PROTOCOL_VERSION, uint=32)
     targets: list[ActionTarget]
+    # Who sends it (the world's controller lease); absent: anonymous.
+    controller: Optional[str] = wire(default=None, omit="none")
 
 
 @dataclass(kw_only=True)

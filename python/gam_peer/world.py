@@ -90,12 +90,23 @@ class WorldClient:
         *,
         timeout_s: float = DEFAULT_TIMEOUT_S,
         execute_timeout_s: Optional[float] = None,
+        controller: Optional[str] = None,
     ) -> None:
         self.session = session
         self.keys = _keys(keys)
         self.camera = camera
         self.timeout_s = timeout_s
         self.execute_timeout_s = execute_timeout_s
+        self.controller = controller
+
+    def declare_controller(self) -> zenoh.LivelinessToken:
+        """Declares the liveliness token ``<ns>/alive/controller/<controller>/<zid>`` that
+        holds the world's lease for this client's executes; undeclare it (or close the
+        session) to end the lease."""
+        if self.controller is None:
+            raise ValueError("an anonymous client (controller=None) holds no lease")
+        key = f"{self.keys.alive_controller(self.controller)}/{self.session.info.zid()}"
+        return self.session.liveliness().declare_token(key)
 
     def use_info(self, info: RobotInfo) -> "WorldClient":
         """Looks through the world's first camera and waits for execute replies as long as
@@ -133,7 +144,7 @@ class WorldClient:
         """``robot/execute``: runs a chunk, one target per control period, and returns the
         state after it (``safety-rejected`` when the filter refuses it)."""
         key = self.keys.robot_execute()
-        payload = encode(ExecuteRequest(targets=list(targets)))
+        payload = encode(ExecuteRequest(targets=list(targets), controller=self.controller))
         timeout = self.execute_timeout_s if self.execute_timeout_s is not None else self.timeout_s
         return _reply(key, self.request(key, payload, timeout), lambda b: decode(ExecuteReply, b))
 

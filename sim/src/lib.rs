@@ -6,6 +6,7 @@
 //! zenoh exactly like a robot would be (see PROTOCOL.md). Simulated time advances only
 //! when actions execute.
 
+mod lease;
 pub mod render;
 pub mod scenes;
 pub mod script;

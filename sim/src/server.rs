@@ -19,6 +19,7 @@ use gam_core::wire::{
 use zenoh::query::Query;
 use zenoh::{Session, Wait};
 
+use crate::lease::Lease;
 use crate::world::{World, WorldError};
 
 /// What went wrong starting the server.
@@ -149,9 +150,11 @@ impl WorldServer {
             queryables.push(q);
         }
         drop(tx);
+        let lease = Lease::start(session, &keys).await.map_err(|e| declare_err(&keys.alive_controllers(), e))?;
+        let serving = Serving { info, real_time_factor: options.real_time_factor, frame_pub, state_pub, lease };
         let thread = std::thread::Builder::new()
             .name("gam-world".into())
-            .spawn(move || world_thread(world, info, options.real_time_factor, rx, frame_pub, state_pub))
+            .spawn(move || world_thread(world, serving, rx))
             .map_err(|e| ServerError::Thread(e.to_string()))?;
         let alive = keys.alive("world");
         let token = session.liveliness().declare_token(alive.clone()).await.map_err(|e| declare_err(&alive, e))?;
@@ -239,18 +242,18 @@ fn world_reply(world: &World) -> Vec<u8> {
     })
 }
 
-fn world_thread(
-    mut world: World,
+/// What the world thread serves with besides the world.
+struct Serving {
     info: RobotInfo,
     real_time_factor: Option<f64>,
-    rx: mpsc::Receiver<(Kind, Query)>,
     frame_pub: zenoh::pubsub::Publisher<'static>,
     state_pub: zenoh::pubsub::Publisher<'static>,
-) {
+    lease: Lease,
+}
+
+fn world_thread(mut world: World, serving: Serving, rx: mpsc::Receiver<(Kind, Query)>) {
     while let Ok((kind, query)) = rx.recv() {
-        let outcome = std::panic::catch_unwind(AssertUnwindSafe(|| {
-            handle(&mut world, &info, real_time_factor, kind, &query, &frame_pub, &state_pub)
-        }));
+        let outcome = std::panic::catch_unwind(AssertUnwindSafe(|| handle(&mut world, &serving, kind, &query)));
         if outcome.is_err() {
             tracing::error!(?kind, "the world panicked handling a request");
             reply_error(&query, &ErrorReply::new(ErrorCode::Internal, "the world failed handling this request", None));
@@ -259,15 +262,8 @@ fn world_thread(
     tracing::info!("world thread stopped");
 }
 
-fn handle(
-    world: &mut World,
-    info: &RobotInfo,
-    real_time_factor: Option<f64>,
-    kind: Kind,
-    query: &Query,
-    frame_pub: &zenoh::pubsub::Publisher<'static>,
-    state_pub: &zenoh::pubsub::Publisher<'static>,
-) {
+fn handle(world: &mut World, serving: &Serving, kind: Kind, query: &Query) {
+    let Serving { info, real_time_factor, frame_pub, state_pub, lease } = serving;
     let result: Result<Vec<u8>, ErrorReply> = match kind {
         Kind::Frame => {
             let with_instance = query.parameters().get("instance").is_some_and(|v| v == "true" || v.is_empty());
@@ -282,9 +278,10 @@ fn handle(
             camera_offset_m: world.config().camera_offset_m,
         })),
         Kind::Execute => decode::<ExecuteRequest>(query).and_then(|req| {
+            lease.check(req.controller.as_deref())?;
             let started = std::time::Instant::now();
             let steps = world.execute(&req.targets).map_err(|e: WorldError| e.to_reply())?;
-            if let Some(rtf) = real_time_factor {
+            if let Some(rtf) = *real_time_factor {
                 let chunk = std::time::Duration::from_secs_f64(steps as f64 * world.control_period_s() / rtf);
                 std::thread::sleep(chunk.saturating_sub(started.elapsed()));
             }

@@ -47,7 +47,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
         let server = WorldServer::start(&session, World::new(WorldConfig::panda()?), keys.clone()).await?;
         let world = WorldClient::new(session.clone(), keys.clone(), "front");
         world.reset(&gam_sim::scenes::sort_into_bowls(), 0).await?;
-        let (skill_server, tracker_service) = super::serve::start_gam_skill(&session, &keys, &args.skill).await?;
+        let served = super::serve::start_gam_skill(&session, &keys, &args.skill).await?;
         let skill = SkillClient::new(session.clone(), keys.clone(), "gam");
         skill.wait_alive(std::time::Duration::from_secs(10)).await?;
         save_png(&world.frame(false).await?, &args.out.join("before.png"))?;
@@ -105,8 +105,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
         }
         save_png(&world.frame(false).await?, &args.out.join("after.png"))?;
         println!("{placed}/{} blocks in their bowls; frames in {}", pairs.len(), args.out.display());
-        drop(skill_server);
-        drop(tracker_service);
+        drop(served);
         server.shutdown();
         session.close().await.map_err(|e| anyhow::anyhow!("closing the session: {e}"))?;
         Ok(())

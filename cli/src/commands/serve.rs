@@ -123,6 +123,21 @@ pub struct SkillComponents {
     /// one); joint limits are still narrowed to those `robot/info` advertises.
     #[arg(long = "urdf", value_name = "FILE")]
     pub urdf: Option<PathBuf>,
+    /// The controller id the skill's executes carry (one key chunk): the world leases the
+    /// arm to the first controller that executes, until its liveliness ends, and refuses
+    /// the others `busy`. `gam eval` gives its embedded skills its own (one per run
+    /// unless set); absent for `gam serve skill`: anonymous executes.
+    #[arg(long, value_name = "ID")]
+    pub controller: Option<String>,
+}
+
+/// The GAM skill as served: its server, its tracker's service (a built-in tracker) and
+/// its controller token (with `--controller`); serving stops when it is dropped.
+#[derive(Debug)]
+pub struct ServedSkill {
+    _server: gam_bus::skill::SkillServer,
+    _tracker: Option<gam_bus::tracker::TrackerServer>,
+    _controller: Option<zenoh::liveliness::LivelinessToken>,
 }
 
 fn parse_xyz(s: &str) -> Result<[f64; 3], String> {
@@ -165,7 +180,7 @@ pub async fn start_gam_skill(
     session: &zenoh::Session,
     keys: &gam_core::keys::KeySpace,
     c: &SkillComponents,
-) -> Result<(gam_bus::skill::SkillServer, Option<gam_bus::tracker::TrackerServer>)> {
+) -> Result<ServedSkill> {
     use gam_bus::world::WorldClient;
     use gam_skills::components::{self, GrounderEnv, HeadEnv, TrackerChoice};
     use gam_skills::grounder::GroundingNoise;
@@ -190,7 +205,8 @@ pub async fn start_gam_skill(
         head = components::heads()
             .build(&c.head, &HeadEnv { robot: robot.clone(), observation: config.observation.clone() })?;
     }
-    let world = world.with_info(&info);
+    let world = world.with_info(&info).with_controller(c.controller.clone());
+    let controller = world.declare_controller().await.context("--controller")?;
     config.camera = info.camera_name().to_owned();
     config.control_period_s = info.control_period_s;
     let grounder_env = GrounderEnv {
@@ -225,7 +241,7 @@ pub async fn start_gam_skill(
     };
     let skill = gam_skills::gam::GamSkill::new(world, grounder, tracker, head, robot, config).await?;
     let server = gam_bus::skill::SkillServer::start(session, keys, "gam", Arc::new(skill)).await?;
-    Ok((server, service))
+    Ok(ServedSkill { _server: server, _tracker: service, _controller: controller })
 }
 
 #[derive(Debug, clap::Args)]
@@ -247,11 +263,10 @@ pub fn skill(args: SkillArgs) -> Result<()> {
     }
     super::runtime()?.block_on(async move {
         let session = bus::open(&bus_config).await.context("opening the zenoh session")?;
-        let (server, service) = start_gam_skill(&session, &keys, &args.components).await?;
+        let served = start_gam_skill(&session, &keys, &args.components).await?;
         tracing::info!(listen = ?bus_config.listen, connect = ?bus_config.connect, "gam skill ready; Ctrl-C stops it");
         until_stopped(args.supervised).await?;
-        drop(server);
-        drop(service);
+        drop(served);
         session.close().await.map_err(|e| anyhow::anyhow!("closing the session: {e}"))?;
         Ok(())
     })

@@ -60,6 +60,9 @@ impl Recipe {
             if let Some(urdf) = &k.urdf {
                 a.extend(["--urdf".into(), urdf.display().to_string()]);
             }
+            if let Some(id) = &k.controller {
+                a.extend(["--controller".into(), id.clone()]);
+            }
         }
         a
     }

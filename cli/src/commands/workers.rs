@@ -85,7 +85,9 @@ pub(crate) struct Hosted {
     /// The children of `--isolate`.
     supervisor: Option<std::sync::Arc<Supervisor>>,
     _worlds: Vec<WorldServer>,
-    _skills: Vec<(gam_bus::skill::SkillServer, Option<gam_bus::tracker::TrackerServer>)>,
+    _skills: Vec<super::serve::ServedSkill>,
+    /// The executors' controller tokens (the worlds' leases).
+    _controllers: Vec<zenoh::liveliness::LivelinessToken>,
     served: Vec<tokio::task::JoinHandle<Result<(), gam_planners::PlannerError>>>,
     sessions: Vec<zenoh::Session>,
 }
@@ -247,8 +249,17 @@ pub(crate) async fn workers(
     if let Some(url) = &opts.rerun_connect {
         gam_rerun::check_viewer(url)?;
     }
-    let mut hosted =
-        Hosted { supervisor: None, _worlds: Vec::new(), _skills: Vec::new(), served: Vec::new(), sessions: Vec::new() };
+    let mut hosted = Hosted {
+        supervisor: None,
+        _worlds: Vec::new(),
+        _skills: Vec::new(),
+        _controllers: Vec::new(),
+        served: Vec::new(),
+        sessions: Vec::new(),
+    };
+    // The controller the executors and the skills act as: the one given, else, for the
+    // skills this eval hosts, one of its own (external skills are set up by whoever runs them).
+    let mut skill_opts = opts.skill.clone();
     let config_file = opts.zenoh_config.clone();
     let mut groups: Vec<(zenoh::Session, KeySpace)> = Vec::with_capacity(n);
     if opts.external {
@@ -279,12 +290,15 @@ pub(crate) async fn workers(
         }
         let session = bus::open(&config).await?;
         hosted.sessions.push(session.clone());
+        if skill_opts.controller.is_none() {
+            skill_opts.controller = Some(format!("gam-eval-{}", session.zid()));
+        }
         let namespaces: Vec<String> =
             (0..n).map(|k| if n == 1 { opts.namespace.clone() } else { format!("{}/w{k}", opts.namespace) }).collect();
         if let Some(endpoint) = &eval_endpoint {
             let logs = dirs.out.map(|d| d.join("logs"));
             let wait = std::time::Duration::from_secs_f64(opts.lost_wait_s);
-            let sup = Supervisor::start(&namespaces, endpoint, &opts.connect, &opts.skill, logs.as_deref(), wait)?;
+            let sup = Supervisor::start(&namespaces, endpoint, &opts.connect, &skill_opts, logs.as_deref(), wait)?;
             hosted.supervisor = Some(std::sync::Arc::new(sup));
         }
         for ns in &namespaces {
@@ -292,7 +306,7 @@ pub(crate) async fn workers(
             if eval_endpoint.is_none() {
                 let world = World::new(WorldConfig::panda()?);
                 hosted._worlds.push(WorldServer::start(&session, world, keys.clone()).await?);
-                hosted._skills.push(super::serve::start_gam_skill(&session, &keys, &opts.skill).await?);
+                hosted._skills.push(super::serve::start_gam_skill(&session, &keys, &skill_opts).await?);
             }
             if let Some(st) = standin {
                 let env = PlannerEnv {
@@ -315,7 +329,9 @@ pub(crate) async fn workers(
     }
     let mut out = Vec::with_capacity(groups.len());
     for (session, keys) in groups {
-        out.push(components(opts, &session, keys, dirs).await?);
+        let c = components(opts, &session, keys, dirs, skill_opts.controller.clone()).await?;
+        hosted._controllers.extend(c.world.declare_controller().await.context("--controller")?);
+        out.push(c);
     }
     Ok((out, hosted))
 }
@@ -326,6 +342,7 @@ async fn components(
     session: &zenoh::Session,
     keys: KeySpace,
     dirs: RunDirs<'_>,
+    controller: Option<String>,
 ) -> Result<Components> {
     let record_dir = dirs.record;
     let ns = keys.namespace().to_owned();
@@ -336,7 +353,7 @@ async fn components(
         .await
         .with_context(|| format!("the world under {ns} is not alive"))?;
     let info = world.info_or_assumed(super::serve::INFO_TIMEOUT).await.context("asking the world for robot/info")?;
-    let world = world.with_info(&info);
+    let world = world.with_info(&info).with_controller(controller);
     let robot = super::serve::robot_model(&info, opts.skill.urdf.as_deref(), "the executor")?;
     let skill = SkillClient::new(session.clone(), keys, "gam");
     skill

@@ -10,6 +10,7 @@ mod support;
 mod eval_runs;
 mod eval_scale;
 mod faults;
+mod lease;
 mod mmdit_head;
 mod molmo2_eval;
 mod molmo2_http;
