@@ -9,7 +9,6 @@ use crate::support::{connect_and_wait_world, spawn_world};
 use gam_bus::world::WorldClient;
 use gam_bus::BusError;
 use gam_core::keys::KeySpace;
-use gam_core::robot::PANDA_READY_Q;
 use gam_core::wire::{ActionTarget, ErrorCode};
 
 fn step(q: [f64; 7]) -> [ActionTarget; 1] {
