@@ -35,9 +35,14 @@ fn parse_mode(s: &str) -> Result<Mode, String> {
 }
 
 impl BusArgs {
-    /// The session config; `default_listen` applies when nothing says where to listen.
+    /// The session config; `default_listen` applies when nothing says where to listen
+    /// (neither `--listen` nor a `--zenoh-config` file, whose own endpoints then stand).
     pub fn config(&self, default_listen: &str) -> BusConfig {
-        let listen = if self.listen.is_empty() { vec![default_listen.to_owned()] } else { self.listen.clone() };
+        let listen = match (self.listen.is_empty(), &self.zenoh_config) {
+            (false, _) => self.listen.clone(),
+            (true, Some(_)) => Vec::new(),
+            (true, None) => vec![default_listen.to_owned()],
+        };
         BusConfig { mode: self.mode, listen, connect: self.connect.clone(), config_file: self.zenoh_config.clone() }
     }
 

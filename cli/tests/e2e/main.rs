@@ -24,5 +24,6 @@ mod report_in_browser;
 mod robot_like;
 mod skill_over_zenoh;
 mod tracker_over_zenoh;
+mod trust;
 mod vision_without_truth;
 mod world_over_zenoh;
