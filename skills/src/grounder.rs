@@ -111,21 +111,29 @@ pub fn pixel_features(frame: &Frame) -> FeatureMap {
     let mut sums = vec![0f32; fw * fh * PIXEL_FEATURE_CHANNELS];
     let mut counts = vec![0u32; fw * fh];
     let mut dcounts = vec![0u32; fw * fh];
-    for y in 0..h {
-        let fy = y / FEATURE_BLOCK_PX;
-        for x in 0..w {
-            let c = fy * fw + x / FEATURE_BLOCK_PX;
-            let i = y * w + x;
-            let rgb = &frame.rgb.data[i * 3..i * 3 + 3];
-            sums[c * 4] += f32::from(rgb[0]);
-            sums[c * 4 + 1] += f32::from(rgb[1]);
-            sums[c * 4 + 2] += f32::from(rgb[2]);
-            counts[c] += 1;
-            let d = frame.depth.data[i];
-            if d.is_finite() {
-                sums[c * 4 + 3] += d;
-                dcounts[c] += 1;
+    // Row by row, one 8-pixel run of a block at a time: each cell adds its pixels in the
+    // same order as a plain x, y loop, so the sums are the same to the bit.
+    let rows = frame.rgb.data.chunks_exact(3 * w).zip(frame.depth.data.chunks_exact(w)).take(h);
+    for (y, (rgb_row, depth_row)) in rows.enumerate() {
+        let first = (y / FEATURE_BLOCK_PX) * fw;
+        let runs = rgb_row.chunks(3 * FEATURE_BLOCK_PX).zip(depth_row.chunks(FEATURE_BLOCK_PX));
+        for (bx, (rgb, depth)) in runs.enumerate() {
+            let c = first + bx;
+            let Some(cell) = sums.get_mut(c * 4..c * 4 + 4) else { continue };
+            let (mut r, mut g, mut b, mut dsum) = (cell[0], cell[1], cell[2], cell[3]);
+            let mut valid = 0u32;
+            for (px, &d) in rgb.chunks_exact(3).zip(depth) {
+                r += f32::from(px[0]);
+                g += f32::from(px[1]);
+                b += f32::from(px[2]);
+                if d.is_finite() {
+                    dsum += d;
+                    valid += 1;
+                }
             }
+            cell.copy_from_slice(&[r, g, b, dsum]);
+            counts[c] += depth.len() as u32;
+            dcounts[c] += valid;
         }
     }
     for c in 0..fw * fh {
@@ -408,5 +416,60 @@ impl Grounder for RemoteGrounder {
         let mut features_frame = frame.clone();
         features_frame.depth = depth.clone();
         Ok(Grounding { objects, depth, features: pixel_features(&features_frame) })
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+    use gam_core::{DepthImage, Rgb8Image};
+
+    /// The plain per-pixel loop `pixel_features` must equal to the bit.
+    fn reference(frame: &Frame) -> Vec<f32> {
+        let (w, h) = (frame.rgb.width_px as usize, frame.rgb.height_px as usize);
+        let (fw, fh) = (w.div_ceil(FEATURE_BLOCK_PX), h.div_ceil(FEATURE_BLOCK_PX));
+        let mut sums = vec![0f32; fw * fh * 4];
+        let (mut counts, mut dcounts) = (vec![0u32; fw * fh], vec![0u32; fw * fh]);
+        for y in 0..h {
+            for x in 0..w {
+                let c = (y / FEATURE_BLOCK_PX) * fw + x / FEATURE_BLOCK_PX;
+                let i = y * w + x;
+                for k in 0..3 {
+                    sums[c * 4 + k] += f32::from(frame.rgb.data[i * 3 + k]);
+                }
+                counts[c] += 1;
+                let d = frame.depth.data[i];
+                if d.is_finite() {
+                    sums[c * 4 + 3] += d;
+                    dcounts[c] += 1;
+                }
+            }
+        }
+        for c in 0..fw * fh {
+            let n = counts[c].max(1) as f32;
+            for k in 0..3 {
+                sums[c * 4 + k] /= n * 255.0;
+            }
+            sums[c * 4 + 3] = if dcounts[c] > 0 { sums[c * 4 + 3] / dcounts[c] as f32 } else { 0.0 };
+        }
+        sums
+    }
+
+    #[test]
+    fn pixel_features_equal_the_plain_loop_to_the_bit() {
+        // A size that is not a multiple of the block, values that round, NaN depths.
+        let (w, h) = (37u32, 21u32);
+        let n = (w * h) as usize;
+        let rgb: Vec<u8> = (0..3 * n).map(|i| ((i * 97 + 13) % 256) as u8).collect();
+        let depth: Vec<f32> =
+            (0..n).map(|i| if i % 11 == 0 { f32::NAN } else { 0.3 + (i as f32 * 0.377).sin().abs() }).collect();
+        let mut frame = crate::tracker::test_frames::frame(0, Rgb8Image { width_px: w, height_px: h, data: rgb });
+        frame.depth = DepthImage { width_px: w, height_px: h, data: depth };
+        let got = pixel_features(&frame);
+        let want = reference(&frame);
+        assert_eq!((got.width, got.height), (5, 3));
+        let bits = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&got.data), bits(&want));
     }
 }

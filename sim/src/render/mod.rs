@@ -82,6 +82,20 @@ impl RenderOutput {
         }
     }
 
+    /// Becomes a copy of `other`, reusing its own buffers (no zeroing first).
+    fn copy_from(&mut self, other: &RenderOutput) {
+        fn copy<T: Copy>(dst: &mut Vec<T>, src: &[T]) {
+            dst.clear();
+            dst.extend_from_slice(src);
+        }
+        copy(&mut self.rgb.data, &other.rgb.data);
+        copy(&mut self.depth.data, &other.depth.data);
+        copy(&mut self.instance.data, &other.instance.data);
+        (self.rgb.width_px, self.rgb.height_px) = (other.rgb.width_px, other.rgb.height_px);
+        (self.depth.width_px, self.depth.height_px) = (other.depth.width_px, other.depth.height_px);
+        (self.instance.width_px, self.instance.height_px) = (other.instance.width_px, other.instance.height_px);
+    }
+
     fn reshape(&mut self, width_px: u32, height_px: u32) {
         let n = width_px as usize * height_px as usize;
         self.rgb.width_px = width_px;
@@ -128,6 +142,33 @@ pub struct Renderer {
     meshes: HashMap<MeshKey, Mesh>,
     noise: NoiseTables,
     raster: Raster,
+    /// The table and background alone, for the camera, table and appearance they were
+    /// drawn with: each frame starts from it and shades only the pixels a solid covers.
+    layer: Option<StaticLayer>,
+    /// The raster holds the static layer plus the draws since (so a restore copies back
+    /// only what those draws may have touched).
+    on_layer: bool,
+}
+
+/// The frame of the static scene (table slab, background floor): the raster state after
+/// the table was drawn, and its shaded output. A frame that starts from it is the same,
+/// bit for bit, as one drawn from scratch: the solids are drawn onto the same z buffer,
+/// and a pixel no solid wins keeps exactly the colour, depth and instance the full pass
+/// would give it.
+struct StaticLayer {
+    camera: CameraModel,
+    table: TableSpec,
+    appearance: Appearance,
+    inv_z: Vec<f32>,
+    tri: Vec<u32>,
+    records: Vec<raster::ShadeRecord>,
+    out: RenderOutput,
+}
+
+impl StaticLayer {
+    fn matches(&self, camera: &CameraModel, table: &TableSpec, appearance: &Appearance) -> bool {
+        self.camera == *camera && self.table == *table && self.appearance == *appearance
+    }
 }
 
 impl std::fmt::Debug for Renderer {
@@ -171,7 +212,8 @@ impl Renderer {
         solids: &[Solid],
         appearance: &Appearance,
     ) -> RenderOutput {
-        let mut out = RenderOutput::zeroed(camera.intrinsics.width_px, camera.intrinsics.height_px);
+        // Empty buffers: `render_into` sizes and fills them (from the static layer).
+        let mut out = RenderOutput::zeroed(0, 0);
         self.render_into(camera, table, solids, appearance, &mut out);
         out
     }
@@ -187,7 +229,6 @@ impl Renderer {
         out: &mut RenderOutput,
     ) {
         let k = &camera.intrinsics;
-        out.reshape(k.width_px, k.height_px);
         let t_base_camera = camera.T_base_camera();
         let cam = Pinhole {
             fx: k.fx_px,
@@ -197,11 +238,13 @@ impl Renderer {
             width: k.width_px as usize,
             height: k.height_px as usize,
         };
-        self.raster.begin(cam);
         let light = Light::new(appearance);
         self.noise.prepare(&appearance.table);
         self.noise.prepare(&appearance.background);
         if !k.is_valid() || !iso_is_finite(&t_base_camera) {
+            self.raster.begin(cam);
+            self.on_layer = false;
+            out.reshape(k.width_px, k.height_px);
             // Nothing can be seen: the background's base colour, no depth.
             let bg = Texture::new(&appearance.background, &self.noise).base();
             let c = light.color(bg, light.floor_factor);
@@ -214,19 +257,37 @@ impl Renderer {
         }
         let t_camera_base = t_base_camera.inverse();
 
-        // Raster pass: the table slab, then every solid.
-        let [x0, x1] = table.x_range_m;
-        let [y0, y1] = table.y_range_m;
-        let thickness = if table.thickness_m.is_finite() { table.thickness_m.max(1e-3) } else { 1e-3 };
-        if x1 > x0 && y1 > y0 {
-            let geometry = SolidGeometry::Box { size_m: [x1 - x0, y1 - y0, thickness] };
-            let pose = Isometry3::from_parts(
-                Translation3::new(0.5 * (x0 + x1), 0.5 * (y0 + y1), -0.5 * thickness),
-                Default::default(),
-            );
-            let k_rgb = [light.rgb[0] as f32, light.rgb[1] as f32, light.rgb[2] as f32];
-            self.draw(&geometry, &t_camera_base, &pose, &light, table.instance_id, true, k_rgb);
+        // The static layer: the table slab drawn and shaded once per camera, table and
+        // appearance; each frame restores its z buffer.
+        match self.layer.take().filter(|l| l.matches(camera, table, appearance)) {
+            Some(layer) => {
+                self.raster.restore(cam, &layer.inv_z, &layer.tri, &layer.records, self.on_layer);
+                self.layer = Some(layer);
+            }
+            None => {
+                self.raster.begin(cam);
+                self.draw_table(table, &t_camera_base, &light);
+                self.raster.mark_clean();
+                let mut static_out = RenderOutput::zeroed(k.width_px, k.height_px);
+                let table_tex = Texture::new(&appearance.table, &self.noise);
+                let bg_tex = Texture::new(&appearance.background, &self.noise);
+                self.shade(&cam, &t_base_camera, &light, &table_tex, &bg_tex, &mut static_out, None);
+                self.layer = Some(StaticLayer {
+                    camera: camera.clone(),
+                    table: *table,
+                    appearance: appearance.clone(),
+                    inv_z: self.raster.inv_z.clone(),
+                    tri: self.raster.tri.clone(),
+                    records: self.raster.records.clone(),
+                    out: static_out,
+                });
+            }
         }
+        let first_solid_record = self.raster.records.len() as u32;
+        // From here on the raster holds the layer plus what the solids draw.
+        self.on_layer = true;
+
+        // Raster pass: every solid onto the table's z buffer.
         for s in solids {
             if !iso_is_finite(&s.T_base_solid) {
                 continue;
@@ -240,10 +301,73 @@ impl Renderer {
             self.draw(&s.geometry, &t_camera_base, &s.T_base_solid, &light, s.instance_id, false, k_rgb);
         }
 
-        // Shading pass.
+        // Shading pass: the static layer's pixels as they are, the solids' shaded.
+        if let Some(layer) = &self.layer {
+            out.copy_from(&layer.out);
+        } else {
+            out.reshape(k.width_px, k.height_px);
+        }
         let table_tex = Texture::new(&appearance.table, &self.noise);
         let bg_tex = Texture::new(&appearance.background, &self.noise);
-        self.shade(&cam, &t_base_camera, &light, &table_tex, &bg_tex, out);
+        self.shade(&cam, &t_base_camera, &light, &table_tex, &bg_tex, out, Some(first_solid_record));
+    }
+
+    /// One frame in one pass, without the static layer: the reference it must equal.
+    #[cfg(test)]
+    fn render_in_one_pass(
+        &mut self,
+        camera: &CameraModel,
+        table: &TableSpec,
+        solids: &[Solid],
+        appearance: &Appearance,
+    ) -> RenderOutput {
+        let k = &camera.intrinsics;
+        let mut out = RenderOutput::zeroed(k.width_px, k.height_px);
+        let t_base_camera = camera.T_base_camera();
+        let cam = Pinhole {
+            fx: k.fx_px,
+            fy: k.fy_px,
+            cx: k.cx_px,
+            cy: k.cy_px,
+            width: k.width_px as usize,
+            height: k.height_px as usize,
+        };
+        let light = Light::new(appearance);
+        self.noise.prepare(&appearance.table);
+        self.noise.prepare(&appearance.background);
+        let t_camera_base = t_base_camera.inverse();
+        self.on_layer = false;
+        self.raster.begin(cam);
+        self.draw_table(table, &t_camera_base, &light);
+        for s in solids {
+            let albedo = [f64::from(s.color_rgb[0]), f64::from(s.color_rgb[1]), f64::from(s.color_rgb[2])];
+            let k_rgb = [
+                (albedo[0] * light.rgb[0]) as f32,
+                (albedo[1] * light.rgb[1]) as f32,
+                (albedo[2] * light.rgb[2]) as f32,
+            ];
+            self.draw(&s.geometry, &t_camera_base, &s.T_base_solid, &light, s.instance_id, false, k_rgb);
+        }
+        let table_tex = Texture::new(&appearance.table, &self.noise);
+        let bg_tex = Texture::new(&appearance.background, &self.noise);
+        self.shade(&cam, &t_base_camera, &light, &table_tex, &bg_tex, &mut out, None);
+        out
+    }
+
+    /// Draws the table slab (the first records of every frame).
+    fn draw_table(&mut self, table: &TableSpec, t_camera_base: &Isometry3<f64>, light: &Light) {
+        let [x0, x1] = table.x_range_m;
+        let [y0, y1] = table.y_range_m;
+        let thickness = if table.thickness_m.is_finite() { table.thickness_m.max(1e-3) } else { 1e-3 };
+        if x1 > x0 && y1 > y0 {
+            let geometry = SolidGeometry::Box { size_m: [x1 - x0, y1 - y0, thickness] };
+            let pose = Isometry3::from_parts(
+                Translation3::new(0.5 * (x0 + x1), 0.5 * (y0 + y1), -0.5 * thickness),
+                Default::default(),
+            );
+            let k_rgb = [light.rgb[0] as f32, light.rgb[1] as f32, light.rgb[2] as f32];
+            self.draw(&geometry, t_camera_base, &pose, light, table.instance_id, true, k_rgb);
+        }
     }
 
     #[allow(clippy::too_many_arguments)]
@@ -273,7 +397,10 @@ impl Renderer {
     }
 
     /// The per-pixel pass: depth and instance from the nearest record, colour from its
-    /// lighting (and the table texture), or the lit background floor.
+    /// lighting (and the table texture), or the lit background floor. With
+    /// `only_from = Some(n)`, only the pixels whose nearest record is `n` or later are
+    /// written (the rest of `out` already holds the static layer).
+    #[allow(clippy::too_many_arguments)]
     fn shade(
         &self,
         cam: &Pinhole,
@@ -282,6 +409,7 @@ impl Renderer {
         table_tex: &Texture,
         bg_tex: &Texture,
         out: &mut RenderOutput,
+        only_from: Option<u32>,
     ) {
         let r: Matrix3<f64> = t_base_camera.rotation.to_rotation_matrix().into_inner();
         let e = t_base_camera.translation.vector;
@@ -309,6 +437,9 @@ impl Renderer {
             let row_ray: [f64; 3] = std::array::from_fn(|i| r[(i, 0)] * u0 + r[(i, 1)] * v + r[(i, 2)]);
             let pixels = rgb_row.chunks_exact_mut(3).zip(depth_row.iter_mut()).zip(inst_row.iter_mut());
             for (x, (((px, d), inst), (&iz, &tri))) in pixels.zip(iz_row.iter().zip(tri_row)).enumerate() {
+                if only_from.is_some_and(|first| !(iz > 0.0 && tri >= first)) {
+                    continue;
+                }
                 let (albedo, k, s) = if iz > 0.0 {
                     let z = 1.0 / iz;
                     let Some(rec) = records.get(tri as usize) else {

@@ -101,6 +101,9 @@ pub(crate) struct Raster {
     screen: Vec<[f64; 2]>,
     codes: Vec<u16>,
     shade: Vec<f64>,
+    /// Pixel rows and columns (first, last) that draws may have written since the last
+    /// `begin`, `restore` or `mark_clean`; `None`: none.
+    dirty: Option<[usize; 4]>,
 }
 
 impl std::fmt::Debug for Raster {
@@ -183,6 +186,47 @@ impl Raster {
         }
         self.inv_z.fill(0.0);
         self.records.clear();
+        self.dirty = None;
+    }
+
+    /// The buffers as they are now are the state a later `restore` is given.
+    pub(crate) fn mark_clean(&mut self) {
+        self.dirty = None;
+    }
+
+    /// Starts a frame from a saved state of the buffers (the same camera's): as `begin`
+    /// followed by the draws that left `inv_z`, `tri` and `records`. With `since_clean`
+    /// (the buffers held that state, marked clean, before the draws since), only the
+    /// pixels those draws may have written are copied back.
+    pub(crate) fn restore(
+        &mut self,
+        cam: Pinhole,
+        inv_z: &[f32],
+        tri: &[u32],
+        records: &[ShadeRecord],
+        since_clean: bool,
+    ) {
+        let same = since_clean && self.cam == cam && self.inv_z.len() == inv_z.len() && self.tri.len() == tri.len();
+        self.cam = cam;
+        match self.dirty.take() {
+            _ if !same => {
+                self.inv_z.clear();
+                self.inv_z.extend_from_slice(inv_z);
+                self.tri.clear();
+                self.tri.extend_from_slice(tri);
+            }
+            Some([r0, r1, c0, c1]) => {
+                let w = cam.width;
+                for row in r0..=r1 {
+                    let span = row * w + c0..row * w + c1 + 1;
+                    self.inv_z[span.clone()].copy_from_slice(&inv_z[span.clone()]);
+                    self.tri[span.clone()].copy_from_slice(&tri[span]);
+                }
+            }
+            None => {}
+        }
+        self.records.clear();
+        self.records.extend_from_slice(records);
     }
 
     /// Whether a camera-frame sphere can touch the image (conservative).
@@ -367,6 +411,11 @@ impl Raster {
         if x0 > x1 || y0 > y1 {
             return false;
         }
+        let (bx0, bx1, by0, by1) = (x0 as usize, x1 as usize, y0 as usize, y1 as usize);
+        self.dirty = Some(match self.dirty {
+            Some([r0, r1, c0, c1]) => [r0.min(by0), r1.max(by1), c0.min(bx0), c1.max(bx1)],
+            None => [by0, by1, bx0, bx1],
+        });
         // Edge functions E(p) = dx (py - ay) - dy (px - ax), >= 0 inside. Ties (E = 0)
         // belong to the edge only for one of the two traversal directions, so an edge
         // shared by two triangles is drawn once.

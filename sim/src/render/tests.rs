@@ -233,6 +233,59 @@ fn render_is_deterministic() {
 }
 
 #[test]
+fn frames_drawn_on_the_static_layer_equal_frames_drawn_in_one_pass() {
+    let cam = camera();
+    let (_, solids) = scene();
+    let textured = Appearance {
+        table: Surface::Noise { rgb_a: [150, 110, 70], rgb_b: [190, 150, 100], scale_m: 0.05, seed: 3 },
+        background: Surface::Checker { rgb_a: [40, 40, 40], rgb_b: [90, 90, 90], cell_m: 0.3 },
+        ..Appearance::default()
+    };
+    let other_cam = CameraModel::look_at(
+        "front",
+        Intrinsics::from_hfov(640, 480, 55f64.to_radians()),
+        Point3::new(1.2, 0.3, 0.8),
+        Point3::new(0.45, 0.0, 0.0),
+    );
+    let mut r = Renderer::new();
+    let mut out = RenderOutput::zeroed(1, 1);
+    // Solids move, come and go (so pixels turn back to table or floor), then the
+    // appearance and the camera change: every frame as the one-pass reference.
+    let moved = |dx: f64| -> Vec<Solid> {
+        solids
+            .iter()
+            .map(|s| {
+                let mut s = s.clone();
+                s.T_base_solid.translation.vector.x += dx;
+                s
+            })
+            .collect()
+    };
+    let plain = Appearance::default();
+    let frames: Vec<(&CameraModel, Vec<Solid>, &Appearance)> = vec![
+        (&cam, solids.clone(), &textured),
+        (&cam, moved(0.03), &textured),
+        (&cam, solids[2..].to_vec(), &textured),
+        (&cam, Vec::new(), &textured),
+        (&cam, moved(-0.05), &plain),
+        (&other_cam, solids.clone(), &plain),
+        (&cam, solids.clone(), &textured),
+    ];
+    let mut invalid = cam.clone();
+    invalid.intrinsics.fx_px = f64::NAN;
+    for (i, (c, s, ap)) in frames.iter().enumerate() {
+        if i == 3 {
+            // A frame that draws nothing in between: the next one starts afresh.
+            r.render_into(&invalid, &table(), s, ap, &mut out);
+        }
+        r.render_into(c, &table(), s, ap, &mut out);
+        let reference = Renderer::new().render_in_one_pass(c, &table(), s, ap);
+        assert!(reference.instance.data.contains(&TABLE_ID), "frame {i} shows the table");
+        assert_same(&out, &reference);
+    }
+}
+
+#[test]
 fn render_cup_hides_block() {
     let block = solid(
         20,

@@ -20,7 +20,7 @@ mod segment;
 pub mod service;
 mod sim_truth;
 #[cfg(test)]
-mod test_frames;
+pub(crate) mod test_frames;
 
 pub use lk::{LkConfig, LkTracker};
 pub use segment::{SegmentConfig, SegmentTracker};
