@@ -130,13 +130,16 @@ pub trait Recovery: Send + Sync {
     /// Called when an episode of worker `worker` ended because `lost` disappeared;
     /// `Ok` once it serves again under the worker's keys (the worker goes on), `Err`
     /// saying why not (the suite stops, every finished episode written).
-    async fn recover(
-        &self,
-        worker: usize,
-        lost: LostComponent,
-        world: &WorldClient,
-        skill: &SkillClient,
-    ) -> Result<(), String>;
+    async fn recover(&self, lost: Lost<'_>) -> Result<(), String>;
+}
+
+/// A world or skill lost by a worker, with that worker's clients.
+#[derive(Debug, Clone, Copy)]
+pub struct Lost<'a> {
+    pub worker: usize,
+    pub component: LostComponent,
+    pub world: &'a WorldClient,
+    pub skill: &'a SkillClient,
 }
 
 /// Waits a bounded time for the world and the skill to be alive again: someone else (a
@@ -149,22 +152,12 @@ pub struct WaitForReturn {
 
 #[async_trait::async_trait]
 impl Recovery for WaitForReturn {
-    async fn recover(
-        &self,
-        worker: usize,
-        lost: LostComponent,
-        world: &WorldClient,
-        skill: &SkillClient,
-    ) -> Result<(), String> {
-        tracing::warn!(
-            worker,
-            component = lost.as_str(),
-            wait_s = self.wait.as_secs_f64(),
-            "waiting for it to come back"
-        );
-        world.wait_alive(self.wait).await.map_err(|e| format!("the world: {e}"))?;
-        skill.wait_alive(self.wait).await.map_err(|e| format!("the skill: {e}"))?;
-        tracing::info!(worker, component = lost.as_str(), "back; the next episode runs");
+    async fn recover(&self, lost: Lost<'_>) -> Result<(), String> {
+        let (worker, component) = (lost.worker, lost.component.as_str());
+        tracing::warn!(worker, component, wait_s = self.wait.as_secs_f64(), "waiting for it to come back");
+        lost.world.wait_alive(self.wait).await.map_err(|e| format!("the world: {e}"))?;
+        lost.skill.wait_alive(self.wait).await.map_err(|e| format!("the skill: {e}"))?;
+        tracing::info!(worker, component, "back; the next episode runs");
         Ok(())
     }
 }
@@ -241,7 +234,8 @@ pub async fn run_suite(
                 // Brought back only when there is another episode to run.
                 let more = next.load(Ordering::SeqCst) < todo.len() && !stop.load(Ordering::SeqCst);
                 if let Some(lost) = lost.filter(|_| more) {
-                    if let Err(message) = recovery.recover(worker, lost, &c.world, &c.skill).await {
+                    let at = Lost { worker, component: lost, world: &c.world, skill: &c.skill };
+                    if let Err(message) = recovery.recover(at).await {
                         let episode = planned_id(&scenarios, &p);
                         result = Err(SuiteError::ComponentLost { worker, component: lost.as_str(), episode, message });
                     }

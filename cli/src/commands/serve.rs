@@ -45,12 +45,31 @@ pub struct WorldArgs {
     pub supervised: bool,
 }
 
+/// Resolves when `gam serve ... --supervised` should stop: its stdin closed or cannot be
+/// read (the eval that started it is gone).
+pub async fn supervisor_gone() {
+    let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+    std::thread::spawn(move || {
+        use std::io::Read as _;
+        let mut buf = [0u8; 64];
+        let mut stdin = std::io::stdin();
+        loop {
+            match stdin.read(&mut buf) {
+                Ok(0) | Err(_) => break,
+                Ok(_) => {}
+            }
+        }
+        let _ = tx.send(());
+    });
+    let _ = rx.await;
+}
+
 /// Waits for Ctrl-C, or with `supervised` for stdin to close (the supervising eval is gone).
 async fn until_stopped(supervised: bool) -> Result<()> {
     if supervised {
         tokio::select! {
             stop = tokio::signal::ctrl_c() => stop.context("waiting for Ctrl-C")?,
-            () = super::supervise::supervisor_gone() => tracing::info!("stdin closed: the supervisor is gone; stopping"),
+            () = supervisor_gone() => tracing::info!("stdin closed: the supervisor is gone; stopping"),
         }
     } else {
         tokio::signal::ctrl_c().await.context("waiting for Ctrl-C")?;

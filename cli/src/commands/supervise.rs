@@ -12,10 +12,8 @@ use std::time::Duration;
 
 use anyhow::{Context, Result};
 use async_trait::async_trait;
-use gam_bus::skill::SkillClient;
-use gam_bus::world::WorldClient;
 use gam_orchestrator::episode::LostComponent;
-use gam_orchestrator::suite::{Recovery, WaitForReturn};
+use gam_orchestrator::suite::{Lost, Recovery, WaitForReturn};
 use tokio::process::{Child, Command};
 use tokio::sync::Mutex;
 
@@ -161,13 +159,8 @@ impl Supervisor {
 
 #[async_trait]
 impl Recovery for Supervisor {
-    async fn recover(
-        &self,
-        worker: usize,
-        lost: LostComponent,
-        world: &WorldClient,
-        skill: &SkillClient,
-    ) -> Result<(), String> {
+    async fn recover(&self, at: Lost<'_>) -> Result<(), String> {
+        let (worker, lost) = (at.worker, at.component);
         {
             let mut pairs = self.pairs.lock().await;
             let pair = pairs.get_mut(worker).ok_or_else(|| format!("worker {worker} has no children"))?;
@@ -187,25 +180,6 @@ impl Recovery for Supervisor {
             }
             *child = pair.recipe.spawn(lost).map_err(|e| format!("{e:#}"))?;
         }
-        self.wait.recover(worker, lost, world, skill).await
+        self.wait.recover(at).await
     }
-}
-
-/// Resolves when `gam serve ... --supervised` should stop: its stdin closed or cannot be
-/// read (the eval that started it is gone).
-pub async fn supervisor_gone() {
-    let (tx, rx) = tokio::sync::oneshot::channel::<()>();
-    std::thread::spawn(move || {
-        use std::io::Read as _;
-        let mut buf = [0u8; 64];
-        let mut stdin = std::io::stdin();
-        loop {
-            match stdin.read(&mut buf) {
-                Ok(0) | Err(_) => break,
-                Ok(_) => {}
-            }
-        }
-        let _ = tx.send(());
-    });
-    let _ = rx.await;
 }

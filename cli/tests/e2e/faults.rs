@@ -69,11 +69,10 @@ fn causes(lines: &[serde_json::Value]) -> std::collections::BTreeMap<String, usi
     out
 }
 
-fn eval_isolated(out: &Path) -> ChildGuard {
+/// `gam eval ARGS` with warnings-only logs, its stderr kept for [`finish`].
+fn spawn_eval(args: &[String]) -> ChildGuard {
     let child = Command::new(support::gam_bin())
-        .args(["eval", &scenario(), "--isolate", "--trials-id", &EPISODES.to_string(), "--trials-ood", "0"])
-        .arg("--out")
-        .arg(out)
+        .args(args)
         .env("RUST_LOG", "warn")
         .stdin(Stdio::null())
         .stdout(Stdio::null())
@@ -81,6 +80,13 @@ fn eval_isolated(out: &Path) -> ChildGuard {
         .spawn()
         .unwrap();
     ChildGuard { child }
+}
+
+fn eval_isolated(out: &Path) -> ChildGuard {
+    let mut args: Vec<String> = vec!["eval".into(), scenario(), "--isolate".into()];
+    args.extend(["--trials-id".into(), EPISODES.to_string(), "--trials-ood".into(), "0".into()]);
+    args.extend(["--out".into(), out.display().to_string()]);
+    spawn_eval(&args)
 }
 
 fn finish(mut eval: ChildGuard) -> (bool, String) {
@@ -158,18 +164,7 @@ async fn an_external_world_that_stays_dead_stops_the_eval_cleanly_and_resume_fin
         }
         a
     };
-    let spawn = |a: Vec<String>| {
-        let child = Command::new(support::gam_bin())
-            .args(a)
-            .env("RUST_LOG", "warn")
-            .stdin(Stdio::null())
-            .stdout(Stdio::null())
-            .stderr(Stdio::piped())
-            .spawn()
-            .unwrap();
-        ChildGuard { child }
-    };
-    let mut eval = spawn(args(false));
+    let mut eval = spawn_eval(&args(false));
     wait_for_lines(&out, 1, &mut eval);
     world.kill();
     let t = Instant::now();
@@ -183,7 +178,7 @@ async fn an_external_world_that_stays_dead_stops_the_eval_cleanly_and_resume_fin
     // The world comes back on its port; the resumed eval runs what was missing.
     let listen = format!("tcp/127.0.0.1:{}", ports[0]);
     let _world = support::spawn_gam(&["serve", "world", "--listen", &listen, "--namespace", &ns]);
-    let (ok, err) = finish(spawn(args(true)));
+    let (ok, err) = finish(spawn_eval(&args(true)));
     assert!(ok, "the resumed eval failed: {err}");
     let all = lines(&out);
     assert_eq!(all.len(), EPISODES, "{:?}", causes(&all));

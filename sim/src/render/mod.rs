@@ -230,17 +230,8 @@ impl Renderer {
     ) {
         let k = &camera.intrinsics;
         let t_base_camera = camera.T_base_camera();
-        let cam = Pinhole {
-            fx: k.fx_px,
-            fy: k.fy_px,
-            cx: k.cx_px,
-            cy: k.cy_px,
-            width: k.width_px as usize,
-            height: k.height_px as usize,
-        };
-        let light = Light::new(appearance);
-        self.noise.prepare(&appearance.table);
-        self.noise.prepare(&appearance.background);
+        let cam = Pinhole::of(k);
+        let light = self.prepare(appearance);
         if !k.is_valid() || !iso_is_finite(&t_base_camera) {
             self.raster.begin(cam);
             self.on_layer = false;
@@ -288,18 +279,7 @@ impl Renderer {
         self.on_layer = true;
 
         // Raster pass: every solid onto the table's z buffer.
-        for s in solids {
-            if !iso_is_finite(&s.T_base_solid) {
-                continue;
-            }
-            let albedo = [f64::from(s.color_rgb[0]), f64::from(s.color_rgb[1]), f64::from(s.color_rgb[2])];
-            let k_rgb = [
-                (albedo[0] * light.rgb[0]) as f32,
-                (albedo[1] * light.rgb[1]) as f32,
-                (albedo[2] * light.rgb[2]) as f32,
-            ];
-            self.draw(&s.geometry, &t_camera_base, &s.T_base_solid, &light, s.instance_id, false, k_rgb);
-        }
+        self.draw_solids(solids, &t_camera_base, &light);
 
         // Shading pass: the static layer's pixels as they are, the solids' shaded.
         if let Some(layer) = &self.layer {
@@ -324,34 +304,37 @@ impl Renderer {
         let k = &camera.intrinsics;
         let mut out = RenderOutput::zeroed(k.width_px, k.height_px);
         let t_base_camera = camera.T_base_camera();
-        let cam = Pinhole {
-            fx: k.fx_px,
-            fy: k.fy_px,
-            cx: k.cx_px,
-            cy: k.cy_px,
-            width: k.width_px as usize,
-            height: k.height_px as usize,
-        };
-        let light = Light::new(appearance);
-        self.noise.prepare(&appearance.table);
-        self.noise.prepare(&appearance.background);
+        let cam = Pinhole::of(k);
+        let light = self.prepare(appearance);
         let t_camera_base = t_base_camera.inverse();
         self.on_layer = false;
         self.raster.begin(cam);
         self.draw_table(table, &t_camera_base, &light);
-        for s in solids {
+        self.draw_solids(solids, &t_camera_base, &light);
+        let table_tex = Texture::new(&appearance.table, &self.noise);
+        let bg_tex = Texture::new(&appearance.background, &self.noise);
+        self.shade(&cam, &t_base_camera, &light, &table_tex, &bg_tex, &mut out, None);
+        out
+    }
+
+    /// The frame's light, with the noise tables of the table and floor textures ready.
+    fn prepare(&mut self, appearance: &Appearance) -> Light {
+        self.noise.prepare(&appearance.table);
+        self.noise.prepare(&appearance.background);
+        Light::new(appearance)
+    }
+
+    /// Draws every solid with a finite pose (after the table).
+    fn draw_solids(&mut self, solids: &[Solid], t_camera_base: &Isometry3<f64>, light: &Light) {
+        for s in solids.iter().filter(|s| iso_is_finite(&s.T_base_solid)) {
             let albedo = [f64::from(s.color_rgb[0]), f64::from(s.color_rgb[1]), f64::from(s.color_rgb[2])];
             let k_rgb = [
                 (albedo[0] * light.rgb[0]) as f32,
                 (albedo[1] * light.rgb[1]) as f32,
                 (albedo[2] * light.rgb[2]) as f32,
             ];
-            self.draw(&s.geometry, &t_camera_base, &s.T_base_solid, &light, s.instance_id, false, k_rgb);
+            self.draw(&s.geometry, t_camera_base, &s.T_base_solid, light, s.instance_id, false, k_rgb);
         }
-        let table_tex = Texture::new(&appearance.table, &self.noise);
-        let bg_tex = Texture::new(&appearance.background, &self.noise);
-        self.shade(&cam, &t_base_camera, &light, &table_tex, &bg_tex, &mut out, None);
-        out
     }
 
     /// Draws the table slab (the first records of every frame).

@@ -30,6 +30,19 @@ pub(crate) struct Pinhole {
     pub height: usize,
 }
 
+impl Pinhole {
+    pub(crate) fn of(k: &gam_core::Intrinsics) -> Self {
+        Self {
+            fx: k.fx_px,
+            fy: k.fy_px,
+            cx: k.cx_px,
+            cy: k.cy_px,
+            width: k.width_px as usize,
+            height: k.height_px as usize,
+        }
+    }
+}
+
 /// What the shading pass needs of the nearest triangle at a pixel.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub(crate) struct ShadeRecord {
