@@ -53,11 +53,6 @@ impl WorldClient {
         self
     }
 
-    /// The controller id its executes carry.
-    pub fn controller(&self) -> Option<&str> {
-        self.controller.as_deref()
-    }
-
     /// Declares this client's controller liveliness token
     /// `<ns>/alive/controller/<id>/<session zid>`: the world's lease held by `id` ends
     /// when every token under `<ns>/alive/controller/<id>` is gone. `Ok(None)` for

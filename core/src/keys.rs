@@ -126,9 +126,9 @@ impl KeySpace {
     pub fn alive_controller(&self, id: &str) -> String {
         format!("{}/alive/controller/{id}", self.ns)
     }
-    /// Every controller's liveliness token: `<ns>/alive/controller/*`.
+    /// Every controller's liveliness tokens: `<ns>/alive/controller/**`.
     pub fn alive_controllers(&self) -> String {
-        format!("{}/alive/controller/*", self.ns)
+        format!("{}/alive/controller/**", self.ns)
     }
 }
 

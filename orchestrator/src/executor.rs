@@ -229,10 +229,8 @@ impl Scored {
     fn lost_line(mut self, trial: &Trial, c: &Components, cause: StepCause) -> EpisodeLine {
         let all: Vec<String> =
             trial.steps.iter().flat_map(|s| (0..s.scored_count()).map(|k| scored_id(s, k))).collect();
-        let mut lost = false;
-        for id in all.into_iter().skip(self.lines.len()) {
-            let (cause, attempts) = if lost { (StepCause::Skipped, 0) } else { (cause, self.attempts) };
-            lost = true;
+        for (k, id) in all.into_iter().skip(self.lines.len()).enumerate() {
+            let (cause, attempts) = if k == 0 { (cause, self.attempts) } else { (StepCause::Skipped, 0) };
             self.lines.push(StepLine { id, completed: false, cause: Some(cause), attempts, placement: None });
         }
         episode_line(trial, c, self.lines, self.stamp_s)

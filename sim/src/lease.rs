@@ -34,8 +34,8 @@ pub(crate) struct Lease {
 impl Lease {
     pub(crate) async fn start(session: &Session, keys: &KeySpace) -> Result<Self, zenoh::Error> {
         let state = Arc::new(Mutex::new(State::default()));
-        let base = keys.alive("controller");
-        let (prefix, watch) = (format!("{base}/"), format!("{base}/**"));
+        let prefix = format!("{}/", keys.alive("controller"));
+        let watch = keys.alive_controllers();
         let s = state.clone();
         let tokens = session
             .liveliness()
