@@ -155,8 +155,22 @@ impl Recovery for WaitForReturn {
     async fn recover(&self, lost: Lost<'_>) -> Result<(), String> {
         let (worker, component) = (lost.worker, lost.component.as_str());
         tracing::warn!(worker, component, wait_s = self.wait.as_secs_f64(), "waiting for it to come back");
-        lost.world.wait_alive(self.wait).await.map_err(|e| format!("the world: {e}"))?;
-        lost.skill.wait_alive(self.wait).await.map_err(|e| format!("the skill: {e}"))?;
+        let deadline = tokio::time::Instant::now() + self.wait;
+        // A token can outlive its world for a moment (it was routed through another
+        // peer): the world is back when it answers.
+        loop {
+            let left = deadline.saturating_duration_since(tokio::time::Instant::now());
+            lost.world.wait_alive(left).await.map_err(|e| format!("the world: {e}"))?;
+            match tokio::time::timeout(left.min(Duration::from_secs(2)), lost.world.state()).await {
+                Ok(Ok(_)) => break,
+                _ if tokio::time::Instant::now() >= deadline => {
+                    return Err(format!("the world: no answer to robot/state within {} s", self.wait.as_secs_f64()))
+                }
+                _ => tokio::time::sleep(Duration::from_millis(100)).await,
+            }
+        }
+        let left = deadline.saturating_duration_since(tokio::time::Instant::now());
+        lost.skill.wait_alive(left.max(Duration::from_millis(500))).await.map_err(|e| format!("the skill: {e}"))?;
         tracing::info!(worker, component, "back; the next episode runs");
         Ok(())
     }
