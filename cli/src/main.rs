@@ -119,6 +119,9 @@ enum Bench {
     /// The default suite again and again in one process, with its memory, file
     /// descriptors, sockets and threads sampled every 50 episodes.
     Soak(commands::eval_bench::BenchSoakArgs),
+    /// Milliseconds of simulation per control period, physics world against kinematic
+    /// (the robot and eight objects, one thread).
+    Physics(commands::bench_physics::BenchPhysicsArgs),
 }
 
 /// Logs to stderr and ignores write errors: a closed stderr (a pipe whose reader left)
@@ -164,6 +167,7 @@ fn main() -> Result<()> {
         Command::Bench { what: Bench::Record(args) } => commands::eval_bench::bench_record(args),
         Command::Bench { what: Bench::Head(args) } => commands::head::bench(args),
         Command::Bench { what: Bench::EvalScaling(args) } => commands::eval_bench::bench_eval_scaling(args),
+        Command::Bench { what: Bench::Physics(args) } => commands::bench_physics::bench_physics(args),
         Command::Bench { what: Bench::Soak(args) } => commands::eval_bench::bench_soak(args),
         Command::Head { what: HeadCmd::Init(args) } => commands::head::init(args),
         Command::Demo(args) => commands::demo::run(args),

@@ -315,6 +315,18 @@ impl RobotModel {
         Ok(changes)
     }
 
+    /// The links the finger joint moves: its own child link and those of the joints that
+    /// mimic it.
+    pub fn finger_links(&self) -> Vec<String> {
+        let Some(finger) = &self.spec.finger_joint else { return Vec::new() };
+        self.urdf
+            .joints
+            .iter()
+            .filter(|j| &j.name == finger || self.finger_mimics.iter().any(|(m, _, _)| m == &j.name))
+            .map(|j| j.child.link.clone())
+            .collect()
+    }
+
     /// The largest gripper width (both fingers open), metres; 0 without a gripper.
     pub fn max_gripper_width_m(&self) -> f64 {
         self.finger_limit.as_ref().map_or(0.0, |l| 2.0 * l.upper_rad)

@@ -112,6 +112,10 @@ pub struct SimInfo {
     /// The offset of the advertised camera position from the true one, base frame,
     /// metres (zero when the calibration is right).
     pub camera_offset_m: [f64; 3],
+    /// Which rules move the objects: `kinematic` or `physics` (absent from simulators
+    /// that predate the physics world).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub world: Option<String>,
 }
 
 /// The optional world keys a [`RobotInfo`] can list in `serves`.

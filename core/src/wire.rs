@@ -344,6 +344,11 @@ impl ObjectKind {
     }
 }
 
+/// The masses an object may be given ([`ObjectSpec::mass_kg`]), kilograms.
+pub const MASS_RANGE_KG: [f64; 2] = [0.005, 5.0];
+/// The friction coefficients an object may be given ([`ObjectSpec::friction`]).
+pub const FRICTION_RANGE: [f64; 2] = [0.0, 2.0];
+
 /// One object of a scene.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -357,6 +362,12 @@ pub struct ObjectSpec {
     pub position_m: [f64; 2],
     #[serde(default)]
     pub yaw_rad: f64,
+    /// Mass in kilograms (the physics world; each kind has a default).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mass_kg: Option<f64>,
+    /// Coulomb friction coefficient (the physics world; each kind has a default).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub friction: Option<f64>,
 }
 
 /// The look of a surface (table top or background).

@@ -189,6 +189,8 @@ fn rust_reset_request() -> ResetRequest {
                     size_m: [0.04, 0.04, 0.04],
                     position_m: [0.5, -0.1],
                     yaw_rad: 0.3,
+                    mass_kg: None,
+                    friction: None,
                 },
                 ObjectSpec {
                     id: "cup_a".into(),
@@ -197,6 +199,8 @@ fn rust_reset_request() -> ResetRequest {
                     size_m: [0.07, 0.07, 0.09],
                     position_m: [0.45, 0.2],
                     yaw_rad: 0.0,
+                    mass_kg: None,
+                    friction: None,
                 },
             ],
             appearance: Appearance {
@@ -226,6 +230,8 @@ fn python_reset_request() -> ResetRequest {
                     size_m: [0.05, 0.05, 0.05],
                     position_m: [0.35, 0.0],
                     yaw_rad: 0.0,
+                    mass_kg: None,
+                    friction: None,
                 },
                 ObjectSpec {
                     id: "bowl_1".into(),
@@ -234,6 +240,8 @@ fn python_reset_request() -> ResetRequest {
                     size_m: [0.16, 0.16, 0.06],
                     position_m: [0.55, -0.25],
                     yaw_rad: -1.25,
+                    mass_kg: None,
+                    friction: None,
                 },
             ],
             appearance: Appearance {

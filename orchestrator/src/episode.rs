@@ -143,6 +143,9 @@ pub struct EpisodeLine {
     pub planner: String,
     pub grounder: String,
     pub tracker: String,
+    /// Which rules the world ran (`kinematic`, `physics`), when it says (`sim/info`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub world: Option<String>,
     pub steps: Vec<StepLine>,
     /// Simulated seconds the episode took.
     pub sim_time_s: f64,

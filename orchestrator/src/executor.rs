@@ -37,6 +37,8 @@ pub struct Components {
     pub evaluator: Box<dyn Evaluator>,
     /// Names for the episode line.
     pub grounder_name: String,
+    /// The world's rules, as `sim/info` names them.
+    pub world_kind: Option<String>,
     /// The robot model, for the observation pose between steps.
     pub robot: gam_core::robot::RobotModel,
     /// The world's control period.
@@ -246,6 +248,7 @@ fn episode_line(trial: &Trial, c: &Components, steps: Vec<StepLine>, sim_time_s:
         seed: trial.seed,
         planner: c.planner.name(),
         grounder: c.grounder_name.clone(),
+        world: c.world_kind.clone(),
         tracker: c.tracker.clone(),
         steps,
         sim_time_s,

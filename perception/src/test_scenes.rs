@@ -17,7 +17,7 @@ pub const WHITE: [u8; 3] = [228, 228, 222];
 pub const GRAY: [u8; 3] = [128, 128, 128];
 
 pub fn obj(id: &str, kind: ObjectKind, rgb: [u8; 3], size_m: [f64; 3], xy: [f64; 2], yaw_rad: f64) -> ObjectSpec {
-    ObjectSpec { id: id.into(), kind, color_rgb: rgb, size_m, position_m: xy, yaw_rad }
+    ObjectSpec { id: id.into(), kind, color_rgb: rgb, size_m, position_m: xy, yaw_rad, mass_kg: None, friction: None }
 }
 
 pub fn block(id: &str, rgb: [u8; 3], xy: [f64; 2], yaw_rad: f64) -> ObjectSpec {

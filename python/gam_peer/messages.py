@@ -443,6 +443,8 @@ class SimInfo(WireMessage):
     engine: str
     true_cameras: list[CameraModel]
     camera_offset_m: list[float] = wire(length=3)
+    #: ``kinematic`` or ``physics`` (absent from simulators that do not say).
+    world: Optional[str] = wire(default=None, omit="none")
 
 
 # ---------------------------------------------------------------------------------------
@@ -458,6 +460,9 @@ class ObjectSpec(WireMessage):
     size_m: list[float] = wire(length=3)
     position_m: list[float] = wire(length=2)
     yaw_rad: float = 0.0
+    #: Mass and friction for a physics world (each kind has a default there).
+    mass_kg: Optional[float] = wire(default=None, omit="none")
+    friction: Optional[float] = wire(default=None, omit="none")
 
 
 @dataclass(kw_only=True)

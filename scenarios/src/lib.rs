@@ -250,6 +250,20 @@ fn validate(f: &ScenarioFile, src: &str, file: &str) -> Result<(), ScenarioError
                 None,
             ));
         }
+        let ranges = [
+            ("mass_kg", o.mass_kg, gam_core::wire::MASS_RANGE_KG, " kg"),
+            ("friction", o.friction, gam_core::wire::FRICTION_RANGE, ""),
+        ];
+        for (name, value, [lo, hi], unit) in ranges {
+            if let Some(v) = value.filter(|v| !(v.is_finite() && (lo..=hi).contains(v))) {
+                return Err(c.at(
+                    &o.id,
+                    &format!("objects[{i}].{name}"),
+                    format!("object `{id}`: {name} {v}{unit} must be in [{lo}, {hi}]"),
+                    None,
+                ));
+            }
+        }
     }
     let l = &f.layout;
     if !(l.x_m[0] < l.x_m[1] && l.y_m[0] < l.y_m[1] && l.spacing_m >= 0.0) {

@@ -85,6 +85,12 @@ pub struct ObjectDecl {
     /// Whether OOD variants may swap it for another instance (shape and size) of its role.
     #[serde(default = "yes")]
     pub vary_instance: bool,
+    /// Mass in kilograms, for the physics world (each kind has a default).
+    #[serde(default)]
+    pub mass_kg: Option<f64>,
+    /// Friction coefficient, for the physics world (each kind has a default).
+    #[serde(default)]
+    pub friction: Option<f64>,
 }
 
 fn yes() -> bool {

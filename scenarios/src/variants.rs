@@ -217,6 +217,8 @@ fn draw(s: &Scenario, variant: Variant, trial: u32, seed: u64) -> Result<Trial, 
                 size_m: size,
                 position_m: xy,
                 yaw_rad: yaw,
+                mass_kg: o.mass_kg,
+                friction: o.friction,
             });
         }
         if ok {
@@ -293,6 +295,8 @@ fn draw(s: &Scenario, variant: Variant, trial: u32, seed: u64) -> Result<Trial, 
                 size_m: size,
                 position_m: xy,
                 yaw_rad: rng.gen_range(-0.6..0.6),
+                mass_kg: None,
+                friction: None,
             });
             infos.push(ObjectInfo { id, kind, color, size_m: size, distractor: true });
         }

@@ -7,6 +7,7 @@
 //! when actions execute.
 
 mod lease;
+pub mod physics;
 pub mod render;
 pub mod scenes;
 pub mod script;

@@ -4,7 +4,7 @@
 use gam_core::wire::{Appearance, ObjectKind, ObjectSpec, SceneSpec};
 
 fn obj(id: &str, kind: ObjectKind, rgb: [u8; 3], size_m: [f64; 3], xy: [f64; 2], yaw_rad: f64) -> ObjectSpec {
-    ObjectSpec { id: id.into(), kind, color_rgb: rgb, size_m, position_m: xy, yaw_rad }
+    ObjectSpec { id: id.into(), kind, color_rgb: rgb, size_m, position_m: xy, yaw_rad, mass_kg: None, friction: None }
 }
 
 /// Red, green, blue and yellow block colours.

@@ -276,6 +276,7 @@ fn handle(world: &mut World, serving: &Serving, kind: Kind, query: &Query) {
             engine: format!("gam-sim {}", env!("CARGO_PKG_VERSION")),
             true_cameras: vec![world.camera().clone()],
             camera_offset_m: world.config().camera_offset_m,
+            world: Some(world.kind().name().to_owned()),
         })),
         Kind::Execute => decode::<ExecuteRequest>(query).and_then(|req| {
             lease.check(req.controller.as_deref())?;
@@ -321,6 +322,11 @@ fn handle(world: &mut World, serving: &Serving, kind: Kind, query: &Query) {
             Ok(world_reply(world))
         }),
         Kind::Truth => decode::<TruthRequest>(query).and_then(|req| {
+            // The physics world judges settled objects (a bounded wait, arm holding still);
+            // a request for object states alone (a grounder's, mid-goal) does not wait.
+            if !req.predicates.is_empty() {
+                world.settle();
+            }
             let values = world.evaluate(&req.predicates).map_err(|e| e.to_reply())?;
             Ok(codec::encode_json(&TruthReply {
                 v: PROTOCOL_VERSION,

@@ -325,7 +325,12 @@ fn manifest(
         tracker: redact_spec(&k.tracker),
         evaluator: redact_spec(&run.evaluator),
         skill,
-        world: if run.external { "external" } else { "embedded" }.to_owned(),
+        world: match (run.external, run.world) {
+            (true, _) => "external",
+            (false, gam_sim::world::WorldKind::Kinematic) => "embedded",
+            (false, gam_sim::world::WorldKind::Physics) => "embedded-physics",
+        }
+        .to_owned(),
         record: args.record,
         plan_episodes,
         shard,

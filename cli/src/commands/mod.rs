@@ -1,6 +1,7 @@
 //! The `gam` subcommands.
 
 pub mod bench;
+pub mod bench_physics;
 pub mod bench_rtt;
 pub mod demo;
 pub mod eval;

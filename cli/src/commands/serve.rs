@@ -7,7 +7,7 @@ use anyhow::{Context, Result};
 use gam_bus as bus;
 use gam_core::robot::{ArmSpec, RobotModel};
 use gam_sim::server::WorldServer;
-use gam_sim::world::{World, WorldConfig};
+use gam_sim::world::{World, WorldConfig, WorldKind};
 
 #[derive(Debug, clap::Args)]
 pub struct WorldArgs {
@@ -40,6 +40,9 @@ pub struct WorldArgs {
     /// divided by this factor (1: real time); as fast as possible without it.
     #[arg(long, value_name = "FACTOR")]
     pub real_time_factor: Option<f64>,
+    /// The world's rules: `kinematic` or `physics` (rigid-body contacts, rapier3d).
+    #[arg(long, value_name = "KIND", default_value = "kinematic")]
+    pub world: WorldKind,
     /// Started by `gam eval --isolate`: also stop when stdin closes.
     #[arg(long, hide = true)]
     pub supervised: bool,
@@ -92,6 +95,7 @@ pub fn world(args: WorldArgs) -> Result<()> {
         anyhow::ensure!(f.is_finite() && f > 0.0, "--real-time-factor must be > 0, got {f}");
     }
     config.camera_offset_m = args.camera_offset_m.unwrap_or([0.0; 3]);
+    config.kind = args.world;
     let keys = args.bus.keys()?;
     let bus_config = args.bus.config(&format!("tcp/127.0.0.1:{}", bus::DEFAULT_PORT));
     super::runtime()?.block_on(async move {

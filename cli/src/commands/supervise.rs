@@ -18,6 +18,7 @@ use tokio::process::{Child, Command};
 use tokio::sync::Mutex;
 
 use super::serve::SkillComponents;
+use gam_sim::world::WorldKind;
 
 /// A loopback port that was free a moment ago, for the eval's session to listen on.
 pub fn free_loopback_port() -> Result<u16> {
@@ -33,6 +34,7 @@ struct Recipe {
     /// The eval's session, and any other endpoints the skill needs (a tracker service).
     connect: Vec<String>,
     skill: SkillComponents,
+    world: WorldKind,
     logs: Option<PathBuf>,
 }
 
@@ -46,6 +48,9 @@ impl Recipe {
         };
         for c in connect {
             a.extend(["--connect".into(), c.clone()]);
+        }
+        if component == LostComponent::World {
+            a.extend(["--world".into(), self.world.name().into()]);
         }
         if component == LostComponent::Skill {
             let k = &self.skill;
@@ -124,6 +129,7 @@ impl Supervisor {
         eval_endpoint: &str,
         extra_connect: &[String],
         skill: &SkillComponents,
+        world: WorldKind,
         logs: Option<&Path>,
         wait: Duration,
     ) -> Result<Self> {
@@ -134,8 +140,14 @@ impl Supervisor {
         for (worker, ns) in namespaces.iter().enumerate() {
             let mut connect = vec![eval_endpoint.to_owned()];
             connect.extend(extra_connect.iter().cloned());
-            let recipe =
-                Recipe { worker, namespace: ns.clone(), connect, skill: skill.clone(), logs: logs.map(Path::to_owned) };
+            let recipe = Recipe {
+                worker,
+                namespace: ns.clone(),
+                connect,
+                skill: skill.clone(),
+                world,
+                logs: logs.map(Path::to_owned),
+            };
             let world = recipe.spawn(LostComponent::World)?;
             let skill = recipe.spawn(LostComponent::Skill)?;
             pairs.push(Pair { recipe, world, skill });

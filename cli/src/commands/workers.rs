@@ -15,7 +15,7 @@ use gam_orchestrator::run_dir::RunDir;
 use gam_planners::PlannerEnv;
 use gam_rerun::{Recorder, RecordingTarget, RECORDING_FILE};
 use gam_sim::server::WorldServer;
-use gam_sim::world::{World, WorldConfig};
+use gam_sim::world::{World, WorldConfig, WorldKind};
 
 use gam_orchestrator::suite::{Recovery, WaitForReturn};
 
@@ -69,6 +69,11 @@ pub struct RunOptions {
     /// `--connect` endpoints are added to it.
     #[arg(long = "zenoh-config", value_name = "FILE")]
     pub zenoh_config: Option<std::path::PathBuf>,
+    /// The embedded world's rules: `kinematic` (a closed gripper carries rigidly, the arm
+    /// passes through objects) or `physics` (rigid-body contacts: grasps hold by friction,
+    /// objects tilt, roll and get pushed).
+    #[arg(long, value_name = "KIND", default_value = "kinematic", conflicts_with = "external")]
+    pub world: WorldKind,
 }
 
 fn positive_s(s: &str) -> Result<f64, String> {
@@ -298,13 +303,21 @@ pub(crate) async fn workers(
         if let Some(endpoint) = &eval_endpoint {
             let logs = dirs.out.map(|d| d.join("logs"));
             let wait = std::time::Duration::from_secs_f64(opts.lost_wait_s);
-            let sup = Supervisor::start(&namespaces, endpoint, &opts.connect, &skill_opts, logs.as_deref(), wait)?;
+            let sup = Supervisor::start(
+                &namespaces,
+                endpoint,
+                &opts.connect,
+                &skill_opts,
+                opts.world,
+                logs.as_deref(),
+                wait,
+            )?;
             hosted.supervisor = Some(std::sync::Arc::new(sup));
         }
         for ns in &namespaces {
             let keys = KeySpace::new(ns)?;
             if eval_endpoint.is_none() {
-                let world = World::new(WorldConfig::panda()?);
+                let world = World::new(WorldConfig { kind: opts.world, ..WorldConfig::panda()? });
                 hosted._worlds.push(WorldServer::start(&session, world, keys.clone()).await?);
                 hosted._skills.push(super::serve::start_gam_skill(&session, &keys, &skill_opts).await?);
             }
@@ -360,6 +373,12 @@ async fn components(
         .wait_alive(std::time::Duration::from_secs(30))
         .await
         .with_context(|| format!("the skill under {ns} is not alive"))?;
+    // What rules the world runs, when it is a simulator that says.
+    let world_kind = if info.serves(gam_core::wire::optional_keys::SIM_INFO) {
+        world.sim_info().await.ok().and_then(|i| i.world)
+    } else {
+        None
+    };
     let planner = gam_planners::builtin().build(&opts.planner, &PlannerEnv { world: world.clone() })?;
     let page = if opts.evaluator == "operator-web" {
         Some(WebOperator::start(&opts.http, world.clone(), "gam", tokio::runtime::Handle::current())?)
@@ -389,6 +408,7 @@ async fn components(
         planner,
         evaluator,
         grounder_name: opts.skill.grounder.clone(),
+        world_kind,
         recording: recording(opts, record_dir, &robot, info.control_period_s, page)?,
         robot,
         control_period_s: info.control_period_s,

@@ -16,6 +16,7 @@ mod molmo2_eval;
 mod molmo2_http;
 mod molmo2_literal;
 mod operator_page;
+mod physics_world;
 mod planner_doctor;
 mod planner_over_zenoh;
 mod recording;

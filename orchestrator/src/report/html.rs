@@ -179,10 +179,11 @@ pub fn render_html(
     let _ = writeln!(out, "<h1>Step completion report</h1>");
     let _ = writeln!(
         out,
-        "<p class=\"meta\">planner <code>{}</code> · grounder <code>{}</code> · tracker <code>{}</code> · seed {} · {} episodes</p>",
+        "<p class=\"meta\">planner <code>{}</code> · grounder <code>{}</code> · tracker <code>{}</code>{} · seed {} · {} episodes</p>",
         escape(&report.planner),
         escape(&report.grounder),
         escape(&report.tracker),
+        report.world.as_deref().map(|w| format!(" · world <code>{}</code>", escape(w))).unwrap_or_default(),
         report.seed,
         report.episodes.len()
     );

@@ -56,10 +56,11 @@ pub fn render_markdown(report: &Report) -> String {
     out.push_str("# Step completion report\n\n");
     let _ = writeln!(
         out,
-        "Planner `{}`, grounder `{}`, tracker `{}`, seed {}; {} episodes.\n",
+        "Planner `{}`, grounder `{}`, tracker `{}`{}, seed {}; {} episodes.\n",
         report.planner,
         report.grounder,
         report.tracker,
+        report.world.as_deref().map(|w| format!(", world `{w}`")).unwrap_or_default(),
         report.seed,
         report.episodes.len()
     );

@@ -74,6 +74,10 @@ pub struct Report {
     pub grounder: String,
     /// The tracker, or [`MIXED`] when the episodes disagree.
     pub tracker: String,
+    /// The world's rules (`kinematic`, `physics`), or [`MIXED`]; absent when no episode
+    /// names them.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub world: Option<String>,
     /// The run seed.
     pub seed: u64,
     /// One entry per task.

@@ -72,6 +72,7 @@ pub fn build_with_task_order(episodes: &[EpisodeLine], meta: &RunMeta, task_orde
         planner: component(&meta.planner, episodes.iter().map(|e| e.planner.as_str())),
         grounder: component(&meta.grounder, episodes.iter().map(|e| e.grounder.as_str())),
         tracker: component(&meta.tracker, episodes.iter().map(|e| e.tracker.as_str())),
+        world: Some(component("", episodes.iter().filter_map(|e| e.world.as_deref()))).filter(|w| !w.is_empty()),
         seed: meta.seed,
         tasks,
         average,

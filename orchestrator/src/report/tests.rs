@@ -17,6 +17,7 @@ fn ep(task: &str, variant: Variant, trial: u32, steps: &[Step]) -> EpisodeLine {
         planner: "scripted".to_string(),
         grounder: "oracle".to_string(),
         tracker: "oracle".to_string(),
+        world: None,
         steps: steps
             .iter()
             .map(|(id, completed, cause)| StepLine {

@@ -18,7 +18,16 @@ fn world() -> World {
 }
 
 fn obj(id: &str, kind: ObjectKind, colour: &str, size_m: [f64; 3], xy: [f64; 2], yaw_rad: f64) -> ObjectSpec {
-    ObjectSpec { id: id.into(), kind, color_rgb: color_rgb(colour).unwrap(), size_m, position_m: xy, yaw_rad }
+    ObjectSpec {
+        id: id.into(),
+        kind,
+        color_rgb: color_rgb(colour).unwrap(),
+        size_m,
+        position_m: xy,
+        yaw_rad,
+        mass_kg: None,
+        friction: None,
+    }
 }
 
 /// What a designer would say about a scene object (its colour name from the palette).
@@ -555,6 +564,8 @@ fn measure_colour_distances() {
                 size_m: [0.045, 0.045, 0.045],
                 position_m: [x, y],
                 yaw_rad: rng.range(-0.6, 0.6),
+                mass_kg: None,
+                friction: None,
             });
         }
         let mut appearance = Appearance::default();
@@ -818,8 +829,16 @@ fn draw(rng: &mut Rng, name: &str, ood: bool) -> (SceneSpec, Vec<ObjectDescripti
                 },
             };
             let yaw = if kind == Block { rng.range(-0.6, 0.6) } else { 0.0 };
-            specs[i] =
-                Some(ObjectSpec { id: d.id.into(), kind, color_rgb: rgb, size_m: size, position_m: xy, yaw_rad: yaw });
+            specs[i] = Some(ObjectSpec {
+                id: d.id.into(),
+                kind,
+                color_rgb: rgb,
+                size_m: size,
+                position_m: xy,
+                yaw_rad: yaw,
+                mass_kg: None,
+                friction: None,
+            });
             descs.push((i, ObjectDescription { id: d.id.into(), kind, color: d.colour.into(), size_m: size }));
         }
         descs.sort_by_key(|(i, _)| *i);
@@ -855,6 +874,8 @@ fn draw(rng: &mut Rng, name: &str, ood: bool) -> (SceneSpec, Vec<ObjectDescripti
                     size_m: size,
                     position_m: xy,
                     yaw_rad: rng.range(-0.6, 0.6),
+                    mass_kg: None,
+                    friction: None,
                 });
             }
             let near: Vec<[u8; 3]> = objects.iter().map(|o| o.color_rgb).collect();

@@ -18,7 +18,7 @@ const SPHERE_SEGMENTS: usize = 24;
 /// Latitude bands of a sphere, pole to pole.
 const SPHERE_RINGS: usize = 16;
 /// Bottom radius of a bowl as a fraction of its top (rim) radius.
-const BOWL_BOTTOM_FRACTION: f64 = 0.7;
+pub(crate) const BOWL_BOTTOM_FRACTION: f64 = 0.7;
 
 /// A triangle mesh in the solid's own frame.
 #[derive(Debug, Clone, Default, PartialEq)]

@@ -34,6 +34,7 @@ use gam_core::nalgebra::{Isometry3, Matrix3, Translation3, Vector3};
 use gam_core::wire::Appearance;
 use gam_core::{CameraModel, DepthImage, InstanceImage, Rgb8Image};
 
+pub(crate) use mesh::BOWL_BOTTOM_FRACTION;
 pub use solid::{Solid, SolidGeometry};
 
 use mesh::Mesh;

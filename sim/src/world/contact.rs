@@ -95,8 +95,13 @@ impl World {
     pub(super) fn update_covers(&mut self) {
         let n = self.objects.len();
         let mut covered = vec![None; n];
+        let slack = if self.physics.is_some() { dynamics::PHYSICS_COVER_SLACK_M } else { 1e-6 };
         for c in 0..n {
             if self.objects[c].spec.kind != ObjectKind::Cup || Some(c) == self.held {
+                continue;
+            }
+            // A cup covers only while it stands on its rim (upside down, as it is placed).
+            if (self.objects[c].pose.rotation * Vector3::z()).z < 0.9 {
                 continue;
             }
             let xy = self.objects[c].xy();
@@ -104,9 +109,9 @@ impl World {
                 if j == c || Some(j) == self.held {
                     continue;
                 }
-                let under = self.objects[j].bottom_z() >= self.objects[c].bottom_z() - 1e-6
+                let under = self.objects[j].bottom_z() >= self.objects[c].bottom_z() - slack
                     && self.objects[j].bottom_z() + self.objects[j].height()
-                        <= self.objects[c].bottom_z() + self.objects[c].height();
+                        <= self.objects[c].bottom_z() + self.objects[c].height() + slack;
                 if under && self.fits_under_cup(j, c, xy) {
                     *slot = Some(c);
                 }
@@ -118,6 +123,10 @@ impl World {
     }
 
     pub(super) fn step(&mut self, t: &ActionTarget) {
+        if self.physics.is_some() {
+            self.step_physics(t);
+            return;
+        }
         let dt = self.config.control_period_s;
         self.q_rad = t.q_rad;
         let max_step = GRIPPER_SPEED_M_S * dt;

@@ -20,6 +20,7 @@ impl World {
     /// changes when the event is invalid.
     pub fn apply_event(&mut self, event: &SimEvent) -> Result<(), WorldError> {
         self.apply_event_now(event)?;
+        self.push_to_physics();
         self.time_s += event_duration_s(event);
         Ok(())
     }

@@ -27,11 +27,13 @@ use rand::SeedableRng;
 use crate::render::{Renderer, Solid, SolidGeometry, TableSpec};
 
 mod contact;
+mod dynamics;
 mod events;
 mod safety;
 mod scene;
 mod truth;
 
+pub use dynamics::WorldKind;
 pub use gam_core::wire::instance_ids::{
     FIRST_OBJECT as FIRST_OBJECT_INSTANCE_ID, ROBOT as ROBOT_INSTANCE_ID, TABLE as TABLE_INSTANCE_ID,
 };
@@ -82,6 +84,8 @@ pub struct WorldConfig {
     /// translated by this much in the base frame, metres, while frames are rendered
     /// from the true camera. Zero: the calibration is right.
     pub camera_offset_m: [f64; 3],
+    /// Which rules move the objects.
+    pub kind: WorldKind,
 }
 
 /// The default calibrated camera: 640x480, 60 degrees horizontal field of view, in front
@@ -109,6 +113,7 @@ impl WorldConfig {
             table: default_table(),
             control_period_s: 0.1,
             camera_offset_m: [0.0; 3],
+            kind: WorldKind::Kinematic,
         })
     }
 }
@@ -239,6 +244,8 @@ pub struct World {
     frame_cache: Option<(u64, Frame)>,
     /// Bumps on every change that affects a rendered frame.
     version: u64,
+    /// The rigid-body scene of a physics world (`None` in the kinematic world).
+    physics: Option<crate::physics::Physics>,
 }
 
 impl World {
@@ -261,6 +268,7 @@ impl World {
             frame_seq: 0,
             frame_cache: None,
             version: 0,
+            physics: None,
         }
     }
 
@@ -307,7 +315,13 @@ impl World {
 
     /// The solids a frame shows: robot links, then objects.
     pub fn solids(&mut self) -> Vec<Solid> {
-        let shapes = self.config.robot.posed_shapes(&self.q_rad, self.gripper_width_m);
+        let mut shapes = self.config.robot.posed_shapes(&self.q_rad, self.gripper_width_m);
+        // The physics world's fingers are where their bodies are.
+        for (k, T_base_shape) in self.finger_shape_poses() {
+            if let Some(s) = shapes.get_mut(k) {
+                s.T_base_shape = T_base_shape;
+            }
+        }
         let mut out: Vec<Solid> = shapes
             .into_iter()
             .map(|s| Solid {
@@ -382,3 +396,7 @@ impl World {
 #[cfg(test)]
 #[allow(clippy::unwrap_used, clippy::expect_used)]
 mod tests;
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used)]
+mod physics_tests;

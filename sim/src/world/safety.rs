@@ -13,6 +13,12 @@ impl World {
         let dt = self.config.control_period_s;
         let max_width = self.config.robot.max_gripper_width_m();
         let mut prev = self.q_rad;
+        // A held object that already touches the table (a physics contact rests a
+        // millimetre or two deep) may stay as deep, but go no deeper.
+        let floor_z = match self.held {
+            Some(h) => self.objects[h].box_base().corners().iter().map(|c| c.z).fold(-0.002, f64::min) - 1e-4,
+            None => -0.002,
+        };
         for (step, t) in targets.iter().enumerate() {
             if let Err(e) = self.config.robot.check_limits(&t.q_rad) {
                 let (j, msg) = match &e {
@@ -67,7 +73,7 @@ impl World {
             } else {
                 tip.z
             };
-            if lowest < -0.002 {
+            if lowest < -0.002 && lowest < floor_z {
                 return Err(WorldError::new(
                     ErrorCode::SafetyRejected,
                     format!("step {step}: the gripper (or what it holds) would reach z = {lowest:.3} m, below the table top"),

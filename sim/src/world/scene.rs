@@ -47,6 +47,26 @@ impl World {
                     field(i, "position_m"),
                 ));
             }
+            if let Some(m) = spec.mass_kg {
+                let [lo, hi] = crate::physics::MASS_RANGE_KG;
+                if !m.is_finite() || !(lo..=hi).contains(&m) {
+                    return Err(WorldError::new(
+                        ErrorCode::BadRequest,
+                        format!("object `{}`: mass {m} kg must be in [{lo}, {hi}]", spec.id),
+                        field(i, "mass_kg"),
+                    ));
+                }
+            }
+            if let Some(f) = spec.friction {
+                let [lo, hi] = crate::physics::FRICTION_RANGE;
+                if !f.is_finite() || !(lo..=hi).contains(&f) {
+                    return Err(WorldError::new(
+                        ErrorCode::BadRequest,
+                        format!("object `{}`: friction {f} must be in [{lo}, {hi}]", spec.id),
+                        field(i, "friction"),
+                    ));
+                }
+            }
             if !spec.yaw_rad.is_finite() {
                 return Err(WorldError::new(ErrorCode::BadRequest, "yaw is not finite", field(i, "yaw_rad")));
             }
@@ -80,9 +100,17 @@ impl World {
                 ));
             }
         }
-        // Valid: commit.
-        self.objects = objects;
-        self.appearance = scene.appearance.clone();
+        // Valid: commit (kept to put back should the physics scene not build).
+        let before = (
+            std::mem::replace(&mut self.objects, objects),
+            std::mem::replace(&mut self.appearance, scene.appearance.clone()),
+            self.camera.clone(),
+            self.q_rad,
+            self.gripper_width_m,
+            self.held,
+            self.seq,
+            self.time_s,
+        );
         self.camera = scene.camera.clone().unwrap_or_else(|| self.config.camera.clone());
         self.q_rad = q;
         self.gripper_width_m = self.config.robot.max_gripper_width_m();
@@ -100,6 +128,22 @@ impl World {
             let xy = self.objects[i].xy();
             let yaw = self.objects[i].spec.yaw_rad;
             self.place(i, xy, yaw);
+        }
+        // A physics scene that cannot be built (solids cutting into each other) leaves the
+        // world as it was.
+        if let Err(e) = self.build_physics() {
+            (
+                self.objects,
+                self.appearance,
+                self.camera,
+                self.q_rad,
+                self.gripper_width_m,
+                self.held,
+                self.seq,
+                self.time_s,
+            ) = before;
+            self.version += 1;
+            return Err(e);
         }
         Ok(())
     }

@@ -40,6 +40,8 @@ fn objects_rest_on_the_table_and_in_bowls() {
         size_m: [0.03, 0.03, 0.03],
         position_m: scene.objects[0].position_m,
         yaw_rad: 0.0,
+        mass_kg: None,
+        friction: None,
     });
     let w = world_with(&scene);
     let objs = w.objects();
