@@ -47,23 +47,16 @@ impl World {
                     field(i, "position_m"),
                 ));
             }
-            if let Some(m) = spec.mass_kg {
-                let [lo, hi] = crate::physics::MASS_RANGE_KG;
-                if !m.is_finite() || !(lo..=hi).contains(&m) {
+            let ranges = [
+                ("mass_kg", spec.mass_kg, crate::physics::MASS_RANGE_KG, " kg"),
+                ("friction", spec.friction, crate::physics::FRICTION_RANGE, ""),
+            ];
+            for (name, value, [lo, hi], unit) in ranges {
+                if let Some(v) = value.filter(|v| !(v.is_finite() && (lo..=hi).contains(v))) {
                     return Err(WorldError::new(
                         ErrorCode::BadRequest,
-                        format!("object `{}`: mass {m} kg must be in [{lo}, {hi}]", spec.id),
-                        field(i, "mass_kg"),
-                    ));
-                }
-            }
-            if let Some(f) = spec.friction {
-                let [lo, hi] = crate::physics::FRICTION_RANGE;
-                if !f.is_finite() || !(lo..=hi).contains(&f) {
-                    return Err(WorldError::new(
-                        ErrorCode::BadRequest,
-                        format!("object `{}`: friction {f} must be in [{lo}, {hi}]", spec.id),
-                        field(i, "friction"),
+                        format!("object `{}`: {name} {v}{unit} must be in [{lo}, {hi}]", spec.id),
+                        field(i, name),
                     ));
                 }
             }
