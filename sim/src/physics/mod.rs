@@ -9,7 +9,7 @@
 //! fraction of a degree at the speeds the safety filter allows, and a kinematic body tracks
 //! it exactly, so a motion that touches nothing has the same joint trajectory as in the
 //! kinematic world, while a link that meets an object pushes it as an arm of unbounded
-//! stiffness would (the push is measured: see [`Physics::robot_contact_impulse_n_s`]).
+//! stiffness would.
 //! The fingers are where force matters, so they are the dynamic part.
 
 use gam_core::nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion, Vector3};
@@ -116,9 +116,6 @@ pub struct Physics {
     finger_target_m: f64,
     finger_max_m: f64,
     substeps: u32,
-    /// Impulse the arm's links and fingers put on objects during the last control period,
-    /// newton-seconds, per object.
-    robot_impulse_n_s: Vec<f64>,
 }
 
 impl std::fmt::Debug for Physics {
@@ -349,7 +346,6 @@ impl Physics {
             let joint = world.impulse_joints.insert(tcp_anchor, body, joint, true);
             fingers.push(Finger { body, colliders, joint, p0_tcp: p0, axis_tcp: axis, shapes: finger_shapes });
         }
-        let n = objects.len();
         let mut link_poses: Vec<Pose> = links.iter().map(|(_, _, k)| to_pose(&shapes[*k].T_base_shape)).collect();
         link_poses.push(to_pose(&tcp));
         Ok(Self {
@@ -363,7 +359,6 @@ impl Physics {
             finger_target_m: (0.5 * gripper_width_m).clamp(0.0, finger_max_m),
             finger_max_m,
             substeps,
-            robot_impulse_n_s: vec![0.0; n],
         })
     }
 
@@ -379,7 +374,6 @@ impl Physics {
     pub fn step_period(&mut self, robot: &mut RobotModel, q_to: &[f64; ARM_DOF], gripper_target_m: f64) {
         let n = self.substeps;
         let dt = 1.0 / PHYSICS_RATE_HZ;
-        self.robot_impulse_n_s.iter_mut().for_each(|v| *v = 0.0);
         let goal = (0.5 * gripper_target_m).clamp(0.0, self.finger_max_m);
         let from = std::mem::take(&mut self.link_poses);
         let to = self.poses_at(robot, q_to);
@@ -393,7 +387,6 @@ impl Physics {
             self.finger_target_m += (goal - self.finger_target_m).clamp(-max_step, max_step);
             self.drive_fingers();
             self.world.step();
-            self.accumulate_robot_impulse();
         }
         self.link_poses = to;
     }
@@ -445,23 +438,6 @@ impl Physics {
                     FINGER_STIFFNESS_N_M,
                     FINGER_DAMPING_N_S_M,
                 );
-            }
-        }
-    }
-
-    fn accumulate_robot_impulse(&mut self) {
-        let robot: Vec<ColliderHandle> = self
-            .links
-            .iter()
-            .map(|(_, c, _)| *c)
-            .chain(self.fingers.iter().flat_map(|f| f.colliders.iter().copied()))
-            .collect();
-        for (i, (_, oc)) in self.objects.iter().enumerate() {
-            for pair in self.world.narrow_phase.contact_pairs_with(*oc) {
-                let other = if pair.collider1 == *oc { pair.collider2 } else { pair.collider1 };
-                if robot.contains(&other) {
-                    self.robot_impulse_n_s[i] += f64::from(pair.total_impulse_magnitude());
-                }
             }
         }
     }
@@ -570,11 +546,6 @@ impl Physics {
             }
         }
         best.map(|(_, s)| s)
-    }
-
-    /// Impulse the arm put on object `i` during the last control period, N s.
-    pub fn robot_contact_impulse_n_s(&self, i: usize) -> f64 {
-        self.robot_impulse_n_s.get(i).copied().unwrap_or(0.0)
     }
 
     /// Whether every body's state is finite.
