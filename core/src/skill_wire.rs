@@ -146,7 +146,15 @@ pub enum FailureCause {
     TargetNotGrounded,
     Unreachable,
     GraspMissed,
+    /// The object left the fingers while it was carried (the opening fell to empty, or
+    /// the object was seen away from the gripper).
+    Slipped,
+    /// The object was lost from the gripper, the skill cannot say how (kept for skills
+    /// that do not tell `slipped`).
     Dropped,
+    /// The world's safety filter refused a chunk: the arm (or what it holds) would have
+    /// pressed on something it must not (the table), moved too fast or left its limits.
+    Collision,
     Timeout,
     Cancelled,
     Internal,
@@ -158,7 +166,9 @@ impl FailureCause {
             FailureCause::TargetNotGrounded => "target-not-grounded",
             FailureCause::Unreachable => "unreachable",
             FailureCause::GraspMissed => "grasp-missed",
+            FailureCause::Slipped => "slipped",
             FailureCause::Dropped => "dropped",
+            FailureCause::Collision => "collision",
             FailureCause::Timeout => "timeout",
             FailureCause::Cancelled => "cancelled",
             FailureCause::Internal => "internal",

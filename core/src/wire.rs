@@ -294,6 +294,47 @@ pub fn frame_from_blobs(prefix: &str, header: &FrameHeader, blobs: &[Blob]) -> R
     })
 }
 
+/// Which rules move the objects of a simulated world (what `sim/info`'s `world` names).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "schema", derive(schemars::JsonSchema))]
+#[serde(rename_all = "snake_case")]
+pub enum WorldKind {
+    /// Kinematic rules: a closed gripper carries what it holds rigidly, opening sets it
+    /// down upright on what is below; the arm passes through objects.
+    Kinematic,
+    /// Rigid-body contacts (rapier3d): grasps hold by friction, objects tilt, roll and
+    /// are pushed by the arm.
+    Physics,
+}
+
+impl WorldKind {
+    pub const ALL: [WorldKind; 2] = [WorldKind::Kinematic, WorldKind::Physics];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            WorldKind::Kinematic => "kinematic",
+            WorldKind::Physics => "physics",
+        }
+    }
+}
+
+impl std::fmt::Display for WorldKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for WorldKind {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        WorldKind::ALL
+            .into_iter()
+            .find(|k| k.name() == s)
+            .ok_or_else(|| format!("unknown world `{s}` (known: kinematic, physics)"))
+    }
+}
+
 /// Kinds of objects the world knows.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, PartialOrd, Ord)]
 #[cfg_attr(feature = "schema", derive(schemars::JsonSchema))]
@@ -466,6 +507,15 @@ pub struct ObjectTruth {
     pub held: bool,
     /// The cup that covers it.
     pub covered_by: Option<String>,
+    /// Control periods since the reset in which any part of the robot (a link or a
+    /// finger) touched it; from a world with contacts (the physics world), absent from
+    /// one without.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub robot_contact_periods: Option<u64>,
+    /// Where its centre was (base frame, metres) when the gripper last let go of it;
+    /// absent until it has been held and let go.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub released_at_m: Option<[f64; 3]>,
 }
 
 /// Reply to `sim/reset` and `sim/event`.

@@ -34,7 +34,22 @@ pub enum StepCause {
     /// The skill could not ground the target.
     TargetNotGrounded,
     GraspMissed,
+    /// The object left the fingers while it was carried.
+    Slipped,
     Dropped,
+    /// Let go of above the destination container, it came to rest outside it (bounced
+    /// out, rolled off, stayed on the rim).
+    DroppedOutside,
+    /// The step's object (or its container) ended tipped over: its up axis turned more
+    /// than [`crate::evaluator::TOPPLED_RAD`] from where it started the attempt.
+    Toppled,
+    /// An object the attempt did not hold (the step's own one too, pushed away instead of
+    /// grasped) moved more than [`crate::evaluator::KNOCKED_M`] because the robot touched
+    /// it.
+    Knocked,
+    /// The world's safety filter refused a chunk (the arm would have pressed on the table,
+    /// moved too fast or left its limits).
+    Collision,
     Unreachable,
     Timeout,
     /// The tracker service did not answer its reinit.
@@ -54,7 +69,7 @@ pub enum StepCause {
 
 impl StepCause {
     /// Every cause, in the report's order (the operator page offers them).
-    pub const ALL: [StepCause; 18] = [
+    pub const ALL: [StepCause; 23] = [
         StepCause::PlannerNone,
         StepCause::PlannerFailed,
         StepCause::PlannerUnusable,
@@ -63,7 +78,12 @@ impl StepCause {
         StepCause::TrackerLost,
         StepCause::TargetNotGrounded,
         StepCause::GraspMissed,
+        StepCause::Slipped,
         StepCause::Dropped,
+        StepCause::DroppedOutside,
+        StepCause::Toppled,
+        StepCause::Knocked,
+        StepCause::Collision,
         StepCause::Unreachable,
         StepCause::Timeout,
         StepCause::Lost,
@@ -85,7 +105,12 @@ impl StepCause {
             StepCause::TrackerLost => "tracker-lost",
             StepCause::TargetNotGrounded => "target-not-grounded",
             StepCause::GraspMissed => "grasp-missed",
+            StepCause::Slipped => "slipped",
             StepCause::Dropped => "dropped",
+            StepCause::DroppedOutside => "dropped-outside",
+            StepCause::Toppled => "toppled",
+            StepCause::Knocked => "knocked",
+            StepCause::Collision => "collision",
             StepCause::Unreachable => "unreachable",
             StepCause::Timeout => "timeout",
             StepCause::Lost => "lost",

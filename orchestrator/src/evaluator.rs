@@ -21,12 +21,15 @@ use async_trait::async_trait;
 use gam_bus::world::WorldClient;
 use gam_core::planner_wire::{SelectAnswer, TargetQuery};
 use gam_core::plugin::{Arg, PluginError, Registry};
-use gam_core::wire::{instance_ids, optional_keys, Frame, ObjectTruth, RobotInfo, SimEvent};
+use gam_core::wire::{instance_ids, optional_keys, Frame, ObjectTruth, Predicate, RobotInfo, SimEvent};
 use gam_scenarios::meaning::{right_target, Achieved, RightTarget, StepCheck};
 use gam_scenarios::{Step, Trial};
 
 use crate::episode::StepCause;
 use crate::layout::{Layout, ViewRenderer};
+
+mod mechanism;
+pub use mechanism::{diagnose, let_go, released_own, ABOVE_CONTAINER_MARGIN_M, KNOCKED_M, TOPPLED_RAD};
 
 /// How far (metres) a destination point may land from the place asked for before the
 /// selection counts as wrong.
@@ -75,6 +78,13 @@ pub trait Evaluator: Send + Sync {
     /// Remembers what the start of the episode looked like.
     async fn begin_episode(&mut self, world: &WorldClient) -> Result<(), EvaluatorError>;
 
+    /// Remembers what the table looked like before an attempt at a step (to tell, if it
+    /// fails, what the attempt did). By default nothing.
+    async fn begin_attempt(&mut self, world: &WorldClient) -> Result<(), EvaluatorError> {
+        let _ = world;
+        Ok(())
+    }
+
     /// Whether it judges selections (and so wants frames with instance ids).
     fn judges_selections(&self) -> bool {
         false
@@ -111,7 +121,8 @@ pub trait Evaluator: Send + Sync {
         Ok(None)
     }
 
-    /// Whether scored step `iteration` of `step` is completed now, and why not.
+    /// Whether scored step `iteration` of `step` is completed now, and why not (the
+    /// order rule, a mechanism the truth shows, a person's choice).
     async fn score(
         &self,
         world: &WorldClient,
@@ -129,12 +140,15 @@ pub struct Verdict {
     pub cause: Option<StepCause>,
     /// The person's label, when a person gave it (recorded in the episode).
     pub label: Option<Label>,
+    /// One of the step's objects is still in the gripper after the attempt (the truth
+    /// says so): a skill that reported it slipped out had lost sight of it.
+    pub still_held: bool,
 }
 
 impl Verdict {
     /// A verdict without a person's label.
     pub fn judged(completed: bool, cause: Option<StepCause>) -> Self {
-        Self { completed, cause, label: None }
+        Self { completed, cause, label: None, still_held: false }
     }
 }
 
@@ -259,6 +273,8 @@ fn operator(env: &EvaluatorEnv, _: Option<&str>) -> Result<Box<dyn Evaluator>, E
 #[derive(Debug, Clone, Default)]
 pub struct SimEvaluator {
     start: Vec<ObjectTruth>,
+    /// The truth before the attempt being scored.
+    before: Vec<ObjectTruth>,
 }
 
 #[async_trait]
@@ -273,6 +289,12 @@ impl Evaluator for SimEvaluator {
 
     async fn begin_episode(&mut self, world: &WorldClient) -> Result<(), EvaluatorError> {
         self.start = world.truth(&[]).await?.objects;
+        self.before = self.start.clone();
+        Ok(())
+    }
+
+    async fn begin_attempt(&mut self, world: &WorldClient) -> Result<(), EvaluatorError> {
+        self.before = world.truth(&[]).await?.objects;
         Ok(())
     }
 
@@ -375,7 +397,8 @@ impl Evaluator for SimEvaluator {
         iteration: u32,
     ) -> Result<Verdict, EvaluatorError> {
         let check = StepCheck::new(trial, step, &self.start).map_err(EvaluatorError::Rule)?;
-        let values = world.truth(&check.predicates).await?.values;
+        let reply = world.truth(&check.predicates).await?;
+        let values = reply.values;
         // One value per predicate asked, in order: a world that answers fewer (or more)
         // would score the step on values that belong to no predicate.
         if values.len() != check.predicates.len() {
@@ -393,9 +416,38 @@ impl Evaluator for SimEvaluator {
         }
         Ok(match check.achieved(&values, iteration) {
             Achieved::Yes => Verdict::judged(true, None),
-            Achieved::No => Verdict::judged(false, None),
+            Achieved::No => {
+                let own = gam_scenarios::meaning::step_objects(step, &self.before);
+                let still_held = reply.objects.iter().any(|o| o.held && own.contains(&o.id));
+                Verdict { still_held, ..Verdict::judged(false, self.mechanism(world, step, &reply.objects).await?) }
+            }
             Achieved::WrongOrder => Verdict::judged(false, Some(StepCause::WrongOrder)),
         })
+    }
+}
+
+impl SimEvaluator {
+    /// What the table shows made the attempt fail ([`diagnose`]); asks the world which
+    /// of the step's objects let go of are inside its container.
+    async fn mechanism(
+        &self,
+        world: &WorldClient,
+        step: &Step,
+        after: &[ObjectTruth],
+    ) -> Result<Option<StepCause>, EvaluatorError> {
+        let released = released_own(step, &self.before, after);
+        let inside: Vec<bool> = match gam_scenarios::meaning::step_container(step) {
+            Some(container) if !released.is_empty() => {
+                let predicates: Vec<Predicate> = released
+                    .iter()
+                    .map(|id| Predicate::Inside { object: id.clone(), container: container.to_owned() })
+                    .collect();
+                world.truth(&predicates).await?.values
+            }
+            _ => Vec::new(),
+        };
+        let is_inside = |id: &str| released.iter().zip(&inside).any(|(r, v)| r == id && *v);
+        Ok(diagnose(step, &self.before, after, &is_inside))
     }
 }
 
@@ -475,7 +527,7 @@ impl Evaluator for OperatorEvaluator {
             .await
             .map_err(|e| EvaluatorError::Operator(e.to_string()))?
             .map_err(EvaluatorError::Operator)?;
-        Ok(Verdict { completed: label.completed, cause: label.cause, label: Some(label) })
+        Ok(Verdict { completed: label.completed, cause: label.cause, label: Some(label), still_held: false })
     }
 }
 

@@ -139,10 +139,29 @@ fn cause_of(f: FailureCause) -> StepCause {
         FailureCause::TargetNotGrounded => StepCause::TargetNotGrounded,
         FailureCause::Unreachable => StepCause::Unreachable,
         FailureCause::GraspMissed => StepCause::GraspMissed,
+        FailureCause::Slipped => StepCause::Slipped,
         FailureCause::Dropped => StepCause::Dropped,
+        FailureCause::Collision => StepCause::Collision,
         FailureCause::Timeout => StepCause::Timeout,
         FailureCause::Cancelled | FailureCause::Internal => StepCause::Internal,
     }
+}
+
+/// A skill's failure that says what it saw, not what happened on the table.
+fn is_symptom(f: FailureCause) -> bool {
+    matches!(
+        f,
+        FailureCause::Unreachable
+            | FailureCause::TargetNotGrounded
+            | FailureCause::Timeout
+            | FailureCause::Dropped
+            | FailureCause::Internal
+    )
+}
+
+/// A cause the evaluator read from the state of the table.
+fn is_mechanism(c: StepCause) -> bool {
+    matches!(c, StepCause::DroppedOutside | StepCause::Toppled | StepCause::Knocked)
 }
 
 async fn apply_events(
@@ -470,6 +489,7 @@ async fn run_step(
             operation: step.operation.clone(),
         });
         observe_pose(c).await?;
+        c.evaluator.begin_attempt(&c.world).await.map_err(|e| EpisodeError::Evaluator(e.to_string()))?;
         let frame = c.world.frame(wants_instance_ids(c)).await?;
         if stream.wants_frames() {
             stream.emit(EpisodeEvent::Frame { frame: Arc::new(frame.clone()), with_depth: true });
@@ -653,6 +673,14 @@ async fn run_step(
             // A wrong selection explains whatever followed from it.
             _ if wrong.is_some() => StepCause::PlannerWrong,
             (Outcome::Succeeded, _) => eval_cause.unwrap_or(StepCause::NotAchieved),
+            // "Slipped out" while the truth has it in the gripper: the skill's tracked
+            // points had moved to something else.
+            (_, Some(FailureCause::Slipped)) if verdict.still_held => StepCause::TrackerLost,
+            // What the truth shows happened on the table explains a skill that ended on a
+            // symptom of it (a target now out of reach or out of sight, time run out).
+            (_, Some(f)) if is_symptom(f) && eval_cause.is_some_and(is_mechanism) => {
+                eval_cause.unwrap_or(StepCause::Internal)
+            }
             // Not grounded because the tracker no longer saw the target's points.
             (_, Some(FailureCause::TargetNotGrounded)) if !unseen_roles.is_empty() => StepCause::TrackerLost,
             (_, Some(f)) => cause_of(f),

@@ -213,7 +213,7 @@ impl OraclePlanner {
 }
 
 fn xy(o: &ObjectTruth) -> [f64; 2] {
-    [o.pose.translation_m[0], o.pose.translation_m[1]]
+    gam_scenarios::meaning::xy_of(o)
 }
 
 fn project_xy(frame: &Frame, p: [f64; 2]) -> Option<PixelPoint> {

@@ -547,6 +547,11 @@ class ObjectTruth(WireMessage):
     resting_on: Optional[str] = None
     held: bool
     covered_by: Optional[str] = None
+    #: Control periods since the reset in which the robot touched it (a world with
+    #: contacts); absent from a world without.
+    robot_contact_periods: Optional[int] = wire(default=None, omit="none", uint=64)
+    #: Where its centre was when the gripper last let go of it (base frame, metres).
+    released_at_m: Optional[list[float]] = wire(default=None, omit="none", length=3)
 
 
 @dataclass(kw_only=True)

@@ -83,7 +83,15 @@ Phase = Literal["grounding", "approach", "descend", "grasp", "lift", "transfer",
 PHASES: tuple[str, ...] = Phase.__args__  # type: ignore[attr-defined]
 Outcome = Literal["succeeded", "failed", "cancelled"]
 FailureCause = Literal[
-    "target-not-grounded", "unreachable", "grasp-missed", "dropped", "timeout", "cancelled", "internal"
+    "target-not-grounded",
+    "unreachable",
+    "grasp-missed",
+    "slipped",
+    "dropped",
+    "collision",
+    "timeout",
+    "cancelled",
+    "internal",
 ]
 
 #: What the put form's client waits beyond ``max_duration_s`` for a result (gam's client).

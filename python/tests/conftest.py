@@ -47,6 +47,11 @@ def require_gam() -> Path:
 endpoint = loopback
 
 
+# The gam processes these tests start run the kinematic world (the fast reference) unless
+# a test says otherwise: the tests check the peers and the protocol, not contact.
+os.environ.setdefault("GAM_WORLD", "kinematic")
+
+
 class Proc:
     """A child process whose output goes to a log file; :meth:`stop` ends it (SIGTERM,
     then SIGKILL after a grace period)."""

@@ -318,3 +318,22 @@ def test_keys_of_a_namespace() -> None:
             KeySpace(bad)
     with pytest.raises(ValueError):
         planner_prefix(k, "a/*")
+
+
+def test_object_truth_contact_history_is_optional_and_checked() -> None:
+    """``robot_contact_periods`` and ``released_at_m`` (a world with contacts) decode and
+    round-trip; absent, they stay absent on the wire; a negative count names the field."""
+    base = {
+        "id": "a", "kind": "block", "instance_id": 10, "color_rgb": [1, 2, 3], "size_m": [0.04, 0.04, 0.04],
+        "pose": {"translation_m": [0.0, 0.0, 0.0], "rotation_wxyz": [1.0, 0.0, 0.0, 0.0]},
+        "box_base": {"center_m": [0.0, 0.0, 0.02], "extents_m": [0.04, 0.04, 0.04], "rotation_wxyz": [1.0, 0.0, 0.0, 0.0]},
+        "resting_on": None, "held": False, "covered_by": None,
+    }
+    full = m.ObjectTruth.from_json(dict(base, robot_contact_periods=3, released_at_m=[0.1, 0.2, 0.3]))
+    assert (full.robot_contact_periods, full.released_at_m) == (3, [0.1, 0.2, 0.3])
+    assert full.to_json()["robot_contact_periods"] == 3
+    plain = m.ObjectTruth.from_json(base).to_json()
+    assert "robot_contact_periods" not in plain and "released_at_m" not in plain
+    with pytest.raises(ProtocolError) as e:
+        m.ObjectTruth.from_json(dict(base, robot_contact_periods=-1))
+    assert e.value.field == "robot_contact_periods"

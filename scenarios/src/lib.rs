@@ -96,6 +96,16 @@ pub struct Scenario {
     /// SHA-256 of the file's text, lowercase hex: what a run directory records so that a
     /// resumed or merged run can tell that the scenario did not change.
     pub sha256: String,
+    /// The line of its `world` key, when it pins one.
+    world_line: Option<usize>,
+}
+
+impl Scenario {
+    /// The world the scenario pins, with where it says so (`file:line`).
+    pub fn pinned_world(&self) -> Option<(gam_core::wire::WorldKind, String)> {
+        let w = self.file.world.as_ref()?;
+        Some((*w.get_ref(), format!("{}:{}", self.source, self.world_line.unwrap_or(0))))
+    }
 }
 
 struct Checker<'a> {
@@ -143,7 +153,8 @@ pub fn load_str(src: &str, file: &str) -> Result<Scenario, ScenarioError> {
         ScenarioError { file: file.into(), line, column, field, message, hint }
     })?;
     validate(&parsed, src, file)?;
-    Ok(Scenario { file: parsed, source: file.into(), sha256: sha256_hex(src.as_bytes()) })
+    let world_line = parsed.world.as_ref().map(|w| line_col(src, w.span().start).0);
+    Ok(Scenario { file: parsed, source: file.into(), sha256: sha256_hex(src.as_bytes()), world_line })
 }
 
 /// SHA-256 of `bytes` as lowercase hex.

@@ -52,9 +52,10 @@ fn find<'a>(list: &'a [ObjectTruth], id: Option<&str>) -> Option<&'a ObjectTruth
     id.and_then(|id| list.iter().find(|o| o.id == id))
 }
 
-/// Base x, y of an object's pose.
+/// Base x, y of an object's centre (its box's): the footprint centre of an upright
+/// object, and still its middle when it has tipped over or rolled.
 pub fn xy_of(o: &ObjectTruth) -> [f64; 2] {
-    [o.pose.translation_m[0], o.pose.translation_m[1]]
+    [o.box_base.center_m[0], o.box_base.center_m[1]]
 }
 
 /// What `query` asks for, given the truth `start` (at the episode's start) and `now`.
@@ -137,6 +138,30 @@ pub fn placement_error_m(target: &PlacementTarget, now: &[ObjectTruth]) -> Optio
     let o = find(now, Some(&target.object))?;
     let [x, y] = xy_of(o);
     Some((x - target.xy_m[0]).hypot(y - target.xy_m[1]))
+}
+
+/// The objects a step may move on purpose: its `object` query's referent, the cup
+/// covering an `covering_cup` query's block (in `now`), or an `any_remaining` query's
+/// candidates. Anything else that moves was moved by accident.
+pub fn step_objects(step: &Step, now: &[ObjectTruth]) -> Vec<String> {
+    let Some(q) = step.targets.iter().find(|t| t.role == "object") else { return Vec::new() };
+    match q.form {
+        QueryForm::Object => q.referent.iter().cloned().collect(),
+        QueryForm::CoveringCup => {
+            find(now, q.referent.as_deref()).and_then(|b| b.covered_by.clone()).into_iter().collect()
+        }
+        QueryForm::AnyRemaining => q.candidates.clone(),
+        QueryForm::StartPosition | QueryForm::FreeSpot => Vec::new(),
+    }
+}
+
+/// The container a step puts its object into: the container of its `inside` or
+/// `inside_count` success rule.
+pub fn step_container(step: &Step) -> Option<&str> {
+    step.success.iter().find_map(|s| match s {
+        Success::Inside { container, .. } | Success::InsideCount { container, .. } => Some(container.as_str()),
+        _ => None,
+    })
 }
 
 /// The cups that could cover something now: every cup not held.
@@ -275,6 +300,8 @@ mod tests {
             resting_on: resting_on.map(Into::into),
             held: false,
             covered_by: None,
+            robot_contact_periods: None,
+            released_at_m: None,
         }
     }
 
@@ -327,11 +354,11 @@ mod tests {
         // restore_layout: the block back to its start pose, with the step's tolerance.
         let t = builtin_trial("restore_layout");
         let mut start = truth("red_block", ObjectKind::Block, None);
-        start.pose.translation_m = [0.5, 0.1, 0.0];
+        start.box_base.center_m = [0.5, 0.1, 0.02];
         let p = placement_target(&t, &t.steps[0], std::slice::from_ref(&start)).unwrap();
         assert_eq!((p.object.as_str(), p.xy_m, p.tolerance_m), ("red_block", [0.5, 0.1], 0.04));
         let mut now = start.clone();
-        now.pose.translation_m = [0.53, 0.14, 0.0];
+        now.box_base.center_m = [0.53, 0.14, 0.02];
         assert!((placement_error_m(&p, &[now.clone()]).unwrap() - 0.05).abs() < 1e-9);
         now.held = true;
         assert!((placement_error_m(&p, std::slice::from_ref(&now)).unwrap() - 0.05).abs() < 1e-9, "held: measured");

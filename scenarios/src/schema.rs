@@ -34,6 +34,11 @@ pub struct ScenarioFile {
     pub uncover_order: Vec<Spanned<String>>,
     #[serde(default)]
     pub variants: Variants,
+    /// The world the task must run on (`kinematic` or `physics`), when it depends on one
+    /// (a task about contact needs physics); any world when absent.
+    #[serde(default)]
+    #[schemars(with = "Option<gam_core::wire::WorldKind>")]
+    pub world: Option<Spanned<gam_core::wire::WorldKind>>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize, JsonSchema)]

@@ -113,6 +113,11 @@ fn internal(goal: &SkillGoal, chunks: u32, started: Instant, message: impl Into<
     SkillResult::failed(&goal.goal_id, FailureCause::Internal, message, chunks, started.elapsed().as_secs_f64())
 }
 
+/// Whether `e` is the world's safety filter refusing a chunk (`safety-rejected`).
+fn is_safety_rejection(e: &gam_bus::BusError) -> bool {
+    matches!(e, gam_bus::BusError::Remote { reply, .. } if reply.error.code == gam_core::wire::ErrorCode::SafetyRejected)
+}
+
 impl GamSkill {
     /// Builds the skill; asks the world for one frame to learn the camera.
     pub async fn new(
@@ -343,6 +348,17 @@ impl Skill for GamSkill {
             let executed = &targets[..n];
             let reply = match self.world.execute(executed).await {
                 Ok(r) => r,
+                // The world's safety filter refused the chunk: what it would have pressed
+                // on (or how it would have moved) is in the message.
+                Err(e @ gam_bus::BusError::Remote { .. }) if is_safety_rejection(&e) => {
+                    return SkillResult::failed(
+                        &goal.goal_id,
+                        FailureCause::Collision,
+                        format!("the world refused the chunk: {e}"),
+                        chunk,
+                        started.elapsed().as_secs_f64(),
+                    );
+                }
                 Err(e) => return internal(&goal, chunk, started, format!("executing the chunk: {e}")),
             };
             period = reply.control_period_s;

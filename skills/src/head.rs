@@ -329,7 +329,7 @@ impl ActionHead for ExpertHead {
                 Phase::Lift | Phase::Transfer | Phase::Place => {
                     if ctx.gripper_width_m < self.config.empty_width_m {
                         return Self::fail(
-                            FailureCause::Dropped,
+                            FailureCause::Slipped,
                             "the gripper closed on nothing: the object slipped out",
                         );
                     }
@@ -337,7 +337,7 @@ impl ActionHead for ExpertHead {
                         let d = (seen.center() - tcp.translation.vector).norm();
                         if self.phase != Phase::Lift && d > self.config.in_hand_tol_m {
                             return Self::fail(
-                                FailureCause::Dropped,
+                                FailureCause::Slipped,
                                 format!("the object is {:.0} mm from the gripper: it is no longer held", d * 1e3),
                             );
                         }

@@ -219,6 +219,7 @@ pub fn eval(mut args: EvalArgs) -> Result<()> {
         );
     }
     let scenarios = load_scenarios(&args.scenarios)?;
+    args.run.resolve_world(&scenarios)?;
     if !args.seeds.is_empty() {
         return eval_seeds(&scenarios, &args);
     }
@@ -443,7 +444,7 @@ pub(crate) fn eval_with(
 }
 
 #[allow(clippy::print_stdout)]
-pub fn run(args: RunArgs) -> Result<()> {
+pub fn run(mut args: RunArgs) -> Result<()> {
     let scenario = if Path::new(&args.scenario).exists() {
         gam_scenarios::load_file(Path::new(&args.scenario)).map_err(|e| anyhow::anyhow!("{e}"))?
     } else {
@@ -453,6 +454,7 @@ pub fn run(args: RunArgs) -> Result<()> {
             format!("no scenario file or built-in scenario `{}` (built-in: {})", args.scenario, names.join(", "))
         })?
     };
+    args.run.resolve_world(std::slice::from_ref(&scenario))?;
     let seed = scenario.trial_seed(args.seed, args.variant, args.trial);
     let trial = scenario.trial(args.variant, args.trial, seed).map_err(|e| anyhow::anyhow!("{e}"))?;
     println!(

@@ -40,8 +40,10 @@ pub struct WorldArgs {
     /// divided by this factor (1: real time); as fast as possible without it.
     #[arg(long, value_name = "FACTOR")]
     pub real_time_factor: Option<f64>,
-    /// The world's rules: `kinematic` or `physics` (rigid-body contacts, rapier3d).
-    #[arg(long, value_name = "KIND", default_value = "kinematic")]
+    /// The world's rules: `physics` (rigid-body contacts, rapier3d) or `kinematic` (a
+    /// closed gripper carries rigidly, the arm passes through objects: the fast
+    /// reference).
+    #[arg(long, value_name = "KIND", env = "GAM_WORLD", default_value = "physics")]
     pub world: WorldKind,
     /// Started by `gam eval --isolate`: also stop when stdin closes.
     #[arg(long, hide = true)]

@@ -69,11 +69,48 @@ pub struct RunOptions {
     /// `--connect` endpoints are added to it.
     #[arg(long = "zenoh-config", value_name = "FILE")]
     pub zenoh_config: Option<std::path::PathBuf>,
-    /// The embedded world's rules: `kinematic` (a closed gripper carries rigidly, the arm
-    /// passes through objects) or `physics` (rigid-body contacts: grasps hold by friction,
-    /// objects tilt, roll and get pushed).
-    #[arg(long, value_name = "KIND", default_value = "kinematic", conflicts_with = "external")]
+    /// The embedded world's rules: `physics` (rigid-body contacts: grasps hold by
+    /// friction, objects tilt, roll and get pushed) or `kinematic` (a closed gripper
+    /// carries rigidly, the arm passes through objects: the fast reference). Without it:
+    /// the world the scenarios pin (`world = ...`), else physics.
+    #[arg(long = "world", value_name = "KIND", env = "GAM_WORLD")]
+    pub world_arg: Option<WorldKind>,
+    /// The world the embedded workers run, once [`RunOptions::resolve_world`] decided it.
+    #[arg(skip = WorldKind::Physics)]
     pub world: WorldKind,
+}
+
+/// The embedded world when neither `--world` nor a scenario says.
+pub const DEFAULT_WORLD: WorldKind = WorldKind::Physics;
+
+impl RunOptions {
+    /// Decides the embedded world: `--world` (or `GAM_WORLD`), else the one the scenarios
+    /// pin, else [`DEFAULT_WORLD`]. A scenario pinning another world than `--world`, or
+    /// two scenarios pinning different ones, is an error naming the files and lines.
+    pub fn resolve_world(&mut self, scenarios: &[gam_scenarios::Scenario]) -> Result<WorldKind> {
+        if self.external {
+            // The world is whatever answers; GAM_WORLD in the environment is no mistake.
+            if let Some(w) = self.world_arg.filter(|_| std::env::var_os("GAM_WORLD").is_none()) {
+                anyhow::bail!(
+                    "--world {w} names the embedded world: with --external the world is the one that answers"
+                );
+            }
+            return Ok(self.world);
+        }
+        let pins: Vec<(WorldKind, String)> = scenarios.iter().filter_map(|s| s.pinned_world()).collect();
+        if let Some((kind, at)) = pins.first() {
+            if let Some((other, other_at)) = pins.iter().find(|(k, _)| k != kind) {
+                anyhow::bail!(
+                    "{at} pins the {kind} world and {other_at} the {other} world: evaluate them in separate runs"
+                );
+            }
+            if let Some(asked) = self.world_arg.filter(|w| w != kind) {
+                anyhow::bail!("{at} pins the {kind} world; --world (or GAM_WORLD) asks for {asked}");
+            }
+        }
+        self.world = self.world_arg.or(pins.first().map(|(k, _)| *k)).unwrap_or(DEFAULT_WORLD);
+        Ok(self.world)
+    }
 }
 
 fn positive_s(s: &str) -> Result<f64, String> {

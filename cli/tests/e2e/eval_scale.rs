@@ -4,10 +4,9 @@
 //! with the field that differs.
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
 use std::time::{Duration, Instant};
 
-use crate::support::{gam_bin, gam_output as gam, out_dir};
+use crate::support::{gam_command, gam_output as gam, out_dir};
 
 fn scenario(name: &str) -> String {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/tasks").join(name).display().to_string()
@@ -101,7 +100,7 @@ fn a_killed_eval_resumes_to_the_same_bytes() {
     ok(&eval(&reference, &[]), "the uninterrupted run");
     let mut args = vec!["eval".to_owned()];
     args.extend(suite_args(&killed));
-    let mut child = Command::new(gam_bin())
+    let mut child = gam_command()
         .args(&args)
         .env("RUST_LOG", "warn")
         .stdout(std::process::Stdio::null())

@@ -71,7 +71,7 @@ fn causes(lines: &[serde_json::Value]) -> std::collections::BTreeMap<String, usi
 
 /// `gam eval ARGS` with warnings-only logs, its stderr kept for [`finish`].
 fn spawn_eval(args: &[String]) -> ChildGuard {
-    let child = Command::new(support::gam_bin())
+    let child = support::gam_command()
         .args(args)
         .env("RUST_LOG", "warn")
         .stdin(Stdio::null())

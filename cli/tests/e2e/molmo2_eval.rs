@@ -9,11 +9,10 @@
 //! HTTP only.
 
 use std::path::Path;
-use std::process::Command;
 use std::time::Instant;
 
 use crate::support::chat_server::{ChatServer, Reply, SeenRequest};
-use crate::support::gam_bin;
+use crate::support::gam_command;
 use gam_bus::world::WorldClient;
 use gam_core::PixelPoint;
 use gam_planners::molmo2::{format_points, GroupSeparator, ImagePoints};
@@ -100,7 +99,7 @@ async fn eval_with_molmo2_over_http_records_the_transcripts() {
     args.extend(["--out".into(), out.display().to_string()]);
     let t = Instant::now();
     let output = tokio::task::spawn_blocking(move || {
-        Command::new(gam_bin()).args(&args).env("RUST_LOG", "warn").env("GAM_MOLMO2_API_KEY", "sk-e2e").output()
+        gam_command().args(&args).env("RUST_LOG", "warn").env("GAM_MOLMO2_API_KEY", "sk-e2e").output()
     })
     .await
     .unwrap()
@@ -174,7 +173,7 @@ async fn eval_with_molmo2_over_http_records_the_transcripts() {
         .find(|p| p.file_name().is_some_and(|n| n.to_string_lossy().ends_with("_start.png")))
         .expect("an rgb keyframe");
     let annotated = dir.join("probe.png");
-    let probe = Command::new(gam_bin())
+    let probe = gam_command()
         .args(["planner", "probe", "--planner", &planner, "--image"])
         .arg(&png)
         .args(["--query", "the blue bowl", "--out"])

@@ -18,10 +18,9 @@
 //! `GAM_LITERAL_TRIALS` sets the trial count (default 4).
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 use crate::support::chat_server::{ChatServer, Reply, SeenRequest};
-use crate::support::gam_bin;
+use crate::support::gam_command;
 use gam_bus::world::WorldClient;
 use gam_core::wire::{Frame, ObjectTruth};
 use gam_core::PixelPoint;
@@ -162,7 +161,7 @@ fn eval(task: &str, ood: bool, trials: u32, planner: &str, ns: &str, ports: &[u1
         args.extend(["--connect".into(), format!("tcp/127.0.0.1:{p}")]);
     }
     args.extend(["--out".into(), out.display().to_string()]);
-    let output = Command::new(gam_bin()).args(&args).env("RUST_LOG", "warn").output().unwrap();
+    let output = gam_command().args(&args).env("RUST_LOG", "warn").output().unwrap();
     assert!(output.status.success(), "gam eval {planner}: {}", String::from_utf8_lossy(&output.stderr));
     out.to_owned()
 }

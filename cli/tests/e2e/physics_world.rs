@@ -42,3 +42,54 @@ fn physics_runs_are_deterministic_and_named_in_the_report() {
     let err = String::from_utf8_lossy(&resumed.stderr);
     assert!(err.contains("world"), "{err}");
 }
+
+/// `restore_layout` with `world = "<pin>"` under its name, in a temporary file.
+fn pinned_scenario(pin: &str) -> std::path::PathBuf {
+    let src =
+        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/tasks/restore_layout.toml"))
+            .unwrap();
+    let text = src.replacen("\ntitle = ", &format!("\nworld = \"{pin}\"\ntitle = "), 1);
+    assert_ne!(text, src, "the scenario has a title line to put the pin before");
+    let path = std::env::temp_dir().join(format!("gam-test-pinned-{pin}-{}.toml", std::process::id()));
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+/// One ID episode of `scenario` with the process's own environment (no GAM_WORLD);
+/// returns the output and what run.json says of the world.
+fn eval_default(scenario: &Path, extra: &[&str], name: &str) -> (std::process::Output, Option<String>) {
+    let out = out_dir(name);
+    let output = crate::support::gam_command()
+        .env_remove("GAM_WORLD")
+        .env("RUST_LOG", "warn")
+        .args(["eval", &scenario.display().to_string(), "--trials-id", "1", "--trials-ood", "0"])
+        .args(["--planner", "oracle", "--grounder", "sim-truth", "--out", &out.display().to_string()])
+        .args(extra)
+        .output()
+        .unwrap();
+    let world = std::fs::read(out.join("run.json"))
+        .ok()
+        .and_then(|b| serde_json::from_slice::<serde_json::Value>(&b).ok())
+        .and_then(|v| v["world"].as_str().map(str::to_owned));
+    (output, world)
+}
+
+#[test]
+fn the_default_world_is_physics_and_a_scenario_may_pin_one() {
+    let plain = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/tasks/restore_layout.toml");
+    let (o, world) = eval_default(&plain, &[], "default-world");
+    ok(&o, "an eval without --world");
+    assert_eq!(world.as_deref(), Some("embedded-physics"), "physics is the default");
+
+    let pinned = pinned_scenario("kinematic");
+    let (o, world) = eval_default(&pinned, &[], "pinned-world");
+    ok(&o, "an eval of a scenario pinning the kinematic world");
+    assert_eq!(world.as_deref(), Some("embedded"), "the scenario's pin wins over the default");
+
+    let (o, _) = eval_default(&pinned, &["--world", "physics"], "pinned-conflict");
+    assert!(!o.status.success(), "--world physics on a scenario pinning kinematic must fail");
+    let err = String::from_utf8_lossy(&o.stderr);
+    let at = format!("{}:4", pinned.display());
+    assert!(err.contains(&at) && err.contains("kinematic") && err.contains("physics"), "{err}");
+    let _ = std::fs::remove_file(pinned);
+}

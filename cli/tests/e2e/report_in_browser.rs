@@ -6,15 +6,14 @@
 //! console check is known to catch one.
 
 use std::path::Path;
-use std::process::Command;
 
 use crate::support::browser::Browser;
-use crate::support::gam_bin;
+use crate::support::gam_command;
 use serde_json::json;
 
 fn small_eval(out: &Path) {
     let sc = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/tasks");
-    let output = Command::new(gam_bin())
+    let output = gam_command()
         .arg("eval")
         .arg(sc.join("sort_into_bowls.toml"))
         .arg(sc.join("restore_layout.toml"))

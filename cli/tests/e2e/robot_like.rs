@@ -6,10 +6,10 @@
 //! test hooks.
 
 use std::io::{Read, Write};
-use std::process::{Command, Stdio};
+use std::process::Stdio;
 use std::time::Duration;
 
-use crate::support::{connect_to_ports, gam_bin, gam_output, out_dir, project, spawn_skill, spawn_world_with};
+use crate::support::{connect_to_ports, gam_command, gam_output, out_dir, project, spawn_skill, spawn_world_with};
 use gam_bus::skill::SkillClient;
 use gam_bus::world::WorldClient;
 use gam_bus::BusError;
@@ -252,7 +252,7 @@ async fn restore_layout_on_a_world_without_sim_keys_with_an_operator() {
     .collect();
 
     // The sim evaluator cannot work without sim keys: refused before the first episode.
-    let o = Command::new(gam_bin()).args(&base).args(["--evaluator", "sim"]).env("RUST_LOG", "warn").output().unwrap();
+    let o = gam_command().args(&base).args(["--evaluator", "sim"]).env("RUST_LOG", "warn").output().unwrap();
     let stderr = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success());
     assert!(
@@ -265,7 +265,7 @@ async fn restore_layout_on_a_world_without_sim_keys_with_an_operator() {
     let v = gam_scenarios::Variant::Id;
     let trials = (0..2).map(|k| scenario.trial(v, k, scenario.trial_seed(0, v, k)).unwrap()).collect();
     let person = Person { world: world.clone(), trials, completed: vec!["restore_red"] };
-    let mut child = Command::new(gam_bin())
+    let mut child = gam_command()
         .args(&base)
         .args(["--evaluator", "operator"])
         .env("RUST_LOG", "warn")

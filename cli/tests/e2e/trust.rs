@@ -7,7 +7,6 @@
 
 use std::net::{IpAddr, Ipv4Addr};
 use std::path::{Path, PathBuf};
-use std::process::Command;
 use std::time::Duration;
 
 use gam_bus::world::WorldClient;
@@ -180,7 +179,7 @@ async fn tls_with_mutual_authentication_and_access_control() {
     let _skill = gam(&["serve", "skill", "--zenoh-config", skill.to_str().unwrap(), "--namespace", &ns]);
     let out = dir.join("eval");
     let sc = format!("{}/../scenarios/tasks/restore_layout.toml", env!("CARGO_MANIFEST_DIR"));
-    let output = Command::new(support::gam_bin())
+    let output = support::gam_command()
         .args(["eval", &sc, "--external", "--namespace", &ns, "--trials-id", "1", "--trials-ood", "0"])
         .args(["--zenoh-config", orchestrator.to_str().unwrap(), "--out", out.to_str().unwrap()])
         .env("RUST_LOG", "warn")

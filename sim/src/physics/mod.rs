@@ -53,6 +53,10 @@ pub const MAX_OVERLAP_M: f64 = 0.002;
 /// Segments of the ring of walls of a bowl or cup.
 const WALL_SEGMENTS: usize = 16;
 
+/// How much closer than a finger is its motor's target must be for the finger to be
+/// squeezing (metres): a finger that only brushes an object holds nothing.
+const SQUEEZE_MARGIN_M: f64 = 0.001;
+
 /// Collision groups: arm links, fingers, objects, the table (and floor).
 const G_LINKS: Group = Group::GROUP_1;
 const G_FINGERS: Group = Group::GROUP_2;
@@ -116,7 +120,12 @@ pub struct Physics {
     finger_target_m: f64,
     finger_max_m: f64,
     substeps: u32,
+    /// Per object: whether a robot collider touched it during the last control period.
+    touched: Vec<bool>,
 }
+
+/// `user_data` of the robot's colliders (links and fingers), to tell them in contacts.
+const ROBOT_COLLIDER: u128 = 1;
 
 impl std::fmt::Debug for Physics {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -275,11 +284,11 @@ impl Physics {
             let body = world.bodies.insert(RigidBodyBuilder::kinematic_position_based().pose(to_pose(&s.T_base_shape)));
             let (shape, local) = robot_shape(&s.shape);
             let collider = world.colliders.insert_with_parent(
-                ColliderBuilder::new(shape).position(local).friction(0.5).collision_groups(InteractionGroups::new(
-                    G_LINKS,
-                    G_OBJECTS,
-                    InteractionTestMode::And,
-                )),
+                ColliderBuilder::new(shape)
+                    .position(local)
+                    .friction(0.5)
+                    .user_data(ROBOT_COLLIDER)
+                    .collision_groups(InteractionGroups::new(G_LINKS, G_OBJECTS, InteractionTestMode::And)),
                 body,
                 &mut world.bodies,
             );
@@ -324,6 +333,7 @@ impl Physics {
                         .position(to_pose(&T_finger_shape) * local)
                         .mass(FINGER_MASS_KG / idx.len() as f32)
                         .friction(FINGER_FRICTION)
+                        .user_data(ROBOT_COLLIDER)
                         .collision_groups(InteractionGroups::new(
                             G_FINGERS,
                             G_OBJECTS | G_TABLE,
@@ -359,6 +369,7 @@ impl Physics {
             finger_target_m: (0.5 * gripper_width_m).clamp(0.0, finger_max_m),
             finger_max_m,
             substeps,
+            touched: vec![false; bodies.len()],
         })
     }
 
@@ -377,6 +388,7 @@ impl Physics {
         let goal = (0.5 * gripper_target_m).clamp(0.0, self.finger_max_m);
         let from = std::mem::take(&mut self.link_poses);
         let to = self.poses_at(robot, q_to);
+        self.touched.iter_mut().for_each(|t| *t = false);
         for k in 1..=n {
             let a = k as f32 / n as f32;
             let poses = from.iter().zip(&to).map(|(p0, p1)| {
@@ -387,8 +399,26 @@ impl Physics {
             self.finger_target_m += (goal - self.finger_target_m).clamp(-max_step, max_step);
             self.drive_fingers();
             self.world.step();
+            self.mark_robot_contacts();
         }
         self.link_poses = to;
+    }
+
+    /// Marks the objects a robot collider touches now.
+    fn mark_robot_contacts(&mut self) {
+        let (world, touched) = (&self.world, &mut self.touched);
+        for ((_, oc), t) in self.objects.iter().zip(touched.iter_mut()).filter(|(_, t)| !**t) {
+            *t = world.narrow_phase.contact_pairs_with(*oc).any(|p| {
+                let other = if p.collider1 == *oc { p.collider2 } else { p.collider1 };
+                p.has_any_active_contact() && world.colliders.get(other).is_some_and(|c| c.user_data == ROBOT_COLLIDER)
+            });
+        }
+    }
+
+    /// Whether a robot collider (a link or a finger) touched object `i` during the last
+    /// control period.
+    pub fn touched_by_robot(&self, i: usize) -> bool {
+        self.touched.get(i).copied().unwrap_or(false)
     }
 
     /// Steps with the arm holding `q_rad` until every object has settled or
@@ -473,6 +503,14 @@ impl Physics {
         }
     }
 
+    /// How far finger `f` is from closed, along its axis.
+    fn finger_opening_m(&self, f: &Finger) -> Option<f64> {
+        let anchor = from_pose(self.world.bodies.get(self.tcp_anchor)?.position());
+        let b = self.world.bodies.get(f.body)?;
+        let p = (anchor.inverse() * from_pose(b.position())).translation.vector;
+        Some((p - f.p0_tcp).dot(&f.axis_tcp).max(0.0))
+    }
+
     /// The measured opening: the sum of both fingers' displacements from closed.
     pub fn gripper_width_m(&self, robot: &mut RobotModel, q_rad: &[f64; ARM_DOF]) -> f64 {
         let tcp_inv = robot.tcp_pose(q_rad).inverse();
@@ -502,9 +540,17 @@ impl Physics {
         self.world.narrow_phase.contact_pair(a, b).is_some_and(|p| p.has_any_active_contact())
     }
 
-    /// The object every finger touches (the one held), if any.
+    /// The object every finger touches while the motors squeeze (their target closer
+    /// than the fingers are: open fingers that brush an object hold nothing), if any.
     pub fn held(&self) -> Option<usize> {
         if self.fingers.len() < 2 {
+            return None;
+        }
+        let squeezing = self
+            .fingers
+            .iter()
+            .all(|f| self.finger_opening_m(f).is_some_and(|s| self.finger_target_m < s - SQUEEZE_MARGIN_M));
+        if !squeezing {
             return None;
         }
         self.objects

@@ -259,6 +259,7 @@ impl World {
         let pose = tcp * self.T_tcp_held;
         self.objects[h].pose = pose;
         let centre = pose * Point3::new(0.0, 0.0, 0.5 * self.objects[h].height());
+        self.objects[h].released_at = Some(centre);
         let yaw = yaw_of(&pose.rotation);
         self.place(h, [centre.x, centre.y], yaw);
     }

@@ -4,46 +4,7 @@
 use super::*;
 use crate::physics::{default_friction, default_mass_kg, default_restitution, BodySpec, Physics};
 
-/// Which rules move the objects.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum WorldKind {
-    /// Kinematic rules: a closed gripper carries what it holds rigidly, opening sets it
-    /// down upright on what is below; the arm passes through objects.
-    #[default]
-    Kinematic,
-    /// Rigid-body contacts (rapier3d): grasps hold by friction, objects tilt, roll and
-    /// are pushed by the arm.
-    Physics,
-}
-
-impl WorldKind {
-    pub const ALL: [WorldKind; 2] = [WorldKind::Kinematic, WorldKind::Physics];
-
-    pub fn name(self) -> &'static str {
-        match self {
-            WorldKind::Kinematic => "kinematic",
-            WorldKind::Physics => "physics",
-        }
-    }
-}
-
-impl std::fmt::Display for WorldKind {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.name())
-    }
-}
-
-impl std::str::FromStr for WorldKind {
-    type Err = String;
-
-    fn from_str(s: &str) -> Result<Self, Self::Err> {
-        WorldKind::ALL
-            .into_iter()
-            .find(|k| k.name() == s)
-            .ok_or_else(|| format!("unknown world `{s}` (known: kinematic, physics)"))
-    }
-}
+pub use gam_core::wire::WorldKind;
 
 /// How far (metres) a physics object's bottom may sit below a cup's rim and still count as
 /// under it: contacts rest with a millimetre or two of penetration.
@@ -101,6 +62,11 @@ impl World {
     pub(super) fn step_physics(&mut self, t: &ActionTarget) {
         let Some(physics) = self.physics.as_mut() else { return };
         physics.step_period(&mut self.config.robot, &t.q_rad, t.gripper_width_m);
+        for (i, o) in self.objects.iter_mut().enumerate() {
+            if physics.touched_by_robot(i) {
+                o.robot_contact_periods += 1;
+            }
+        }
         self.q_rad = t.q_rad;
         self.sync_from_physics();
         self.advance(self.config.control_period_s);
@@ -139,7 +105,23 @@ impl World {
             }
             o.resting_on = physics.support_of(i).flatten();
         }
+        let was_held = self.held;
         self.held = physics.held();
+        // An object in a container that no contact shows resting on anything from below
+        // (leaning on a wall, wedged between a wall and another object) is in the
+        // container: what rests on it and the `inside` predicate agree.
+        for i in 0..self.objects.len() {
+            if self.objects[i].resting_on.is_none() && self.held != Some(i) {
+                let container = (0..self.objects.len()).find(|&c| self.inside(i, c));
+                if container.is_some() {
+                    self.objects[i].resting_on = container;
+                }
+            }
+        }
+        if let Some(h) = was_held.filter(|&h| self.held != Some(h)) {
+            let o = &mut self.objects[h];
+            o.released_at = Some(o.pose * Point3::new(0.0, 0.0, 0.5 * o.spec.size_m[2]));
+        }
         self.gripper_width_m = physics.gripper_width_m(&mut self.config.robot, &self.q_rad);
         if let Some(h) = self.held {
             let tcp = self.config.robot.tcp_pose(&self.q_rad);

@@ -126,6 +126,10 @@ struct Obj {
     pose: Isometry3<f64>,
     resting_on: Option<usize>,
     covered_by: Option<usize>,
+    /// Control periods since the reset in which the robot touched it (physics only).
+    robot_contact_periods: u64,
+    /// Its centre when the gripper last let go of it.
+    released_at: Option<Point3<f64>>,
 }
 
 impl Obj {
@@ -164,12 +168,38 @@ impl Obj {
         }
     }
 
+    /// Its lowest point's height: the footprint's for an upright object, whatever it
+    /// touches the table with for one that has tipped over or rolled.
     fn bottom_z(&self) -> f64 {
-        self.pose.translation.z
+        self.centre().z - self.half_height_along(&Vector3::z())
     }
 
+    /// Its centre's x, y: the footprint centre for an upright object.
     fn xy(&self) -> [f64; 2] {
-        [self.pose.translation.x, self.pose.translation.y]
+        let c = self.centre();
+        [c.x, c.y]
+    }
+
+    /// The centre of its shape.
+    fn centre(&self) -> Point3<f64> {
+        self.pose * Point3::new(0.0, 0.0, 0.5 * self.height())
+    }
+
+    /// How far its shape reaches from its centre along the unit direction `dir`.
+    fn half_height_along(&self, dir: &Vector3<f64>) -> f64 {
+        let h = Vector3::from(self.spec.size_m) * 0.5;
+        let r = self.pose.rotation;
+        match self.spec.kind {
+            ObjectKind::Ball => self.radius(),
+            ObjectKind::Block | ObjectKind::Bin => {
+                (0..3).map(|k| h[k] * (r * Vector3::ith(k, 1.0)).dot(dir).abs()).sum()
+            }
+            // Round kinds: a disc of the radius, extruded along the axis.
+            _ => {
+                let zc = (r * Vector3::z()).dot(dir).abs();
+                self.radius() * (1.0 - zc * zc).max(0.0).sqrt() + h.z * zc
+            }
+        }
     }
 
     /// The bounding box in the base frame.

@@ -80,6 +80,12 @@ fn the_hand_pushes_a_block_in_physics_and_passes_through_it_in_the_kinematic_wor
     let p = pose_of(&physics, "b").translation;
     assert!(p.y > 0.03, "the block was pushed along +y: now at {p:?}");
     assert_eq!(physics.evaluate(&near_start).unwrap(), vec![false]);
+    // The truth says the robot touched it (what tells `knocked`); the kinematic world
+    // has no contacts to count.
+    let touched = physics.objects()[0].robot_contact_periods.unwrap();
+    assert!(touched >= 2, "touched in {touched} periods");
+    assert_eq!(kinematic.objects()[0].robot_contact_periods, None);
+    assert_eq!(physics.objects()[0].released_at_m, None, "pushed, never held");
 }
 
 #[test]
@@ -104,6 +110,32 @@ fn a_centred_grasp_carries_a_block_30_cm_into_a_bowl() {
         ])
         .unwrap();
     assert_eq!(v, vec![true, false], "block at {:?}", pose_of(&w, "b").translation);
+    // Let go of above the bowl (what tells `dropped-outside` from a slip on the way).
+    let at = w.objects()[0].released_at_m.expect("released");
+    assert!((at[0] - 0.45).hypot(at[1] - 0.15) < 0.03 && at[2] > 0.03, "let go of at {at:?}");
+    assert_eq!(w.objects()[1].robot_contact_periods, Some(0), "the bowl was never touched");
+}
+
+#[test]
+fn a_ball_that_rolled_is_inside_by_its_centre_and_its_lowest_point() {
+    let s = scene(vec![
+        object("ball", ObjectKind::Ball, BLOCK, [0.45, 0.15]),
+        object("bowl", ObjectKind::Bowl, [0.16, 0.16, 0.06], [0.6, -0.2]),
+    ]);
+    let mut w = world(WorldKind::Physics, &s);
+    // The ball on the bowl's floor, its body frame turned upside down (as after rolling):
+    // its frame's origin (the "bottom" of an upright ball) is now at its top.
+    let floor = w.objects()[1].pose.translation_m[2] + BOWL_WALL_M;
+    let turned = Isometry3::from_parts(
+        Translation3::new(0.6, -0.2, floor + 0.04),
+        UnitQuaternion::from_euler_angles(std::f64::consts::PI, 0.0, 0.0),
+    );
+    w.physics.as_mut().unwrap().set_object_pose(0, &turned);
+    hold(&mut w, 10);
+    w.settle();
+    let inside = [Predicate::Inside { object: "ball".into(), container: "bowl".into() }];
+    assert_eq!(w.evaluate(&inside).unwrap(), vec![true], "ball at {:?}", pose_of(&w, "ball"));
+    assert_eq!(w.objects()[0].resting_on.as_deref(), Some("bowl"));
 }
 
 #[test]
@@ -265,4 +297,24 @@ fn degenerate_scenes_are_refused() {
     // The kinematic world stacks nothing here and lets them pass through each other.
     let mut k = World::new(config(WorldKind::Kinematic));
     k.reset(&scene(vec![a, object("b", ObjectKind::Block, BLOCK, [0.5, 0.021])]), 0).unwrap();
+}
+
+/// A 7 cm cup upside down between fingers open 8 cm: the fingers brush it on the way down
+/// (it is held by nothing then), closing lifts it by its walls.
+#[test]
+fn open_fingers_that_brush_a_cup_hold_nothing_and_closing_lifts_it() {
+    let s = scene(vec![object("cup", ObjectKind::Cup, [0.07, 0.07, 0.07], [0.493, -0.125])]);
+    let mut w = world(WorldKind::Physics, &s);
+    let mut robot = RobotModel::panda().unwrap();
+    let b = w.objects()[0].box_base;
+    let targets = pick_and_place(&mut robot, w.state().q_rad, w.control_period_s(), &b, [0.3, 0.0], 0.08).unwrap();
+    let close = targets.iter().position(|t| t.gripper_width_m == 0.0).unwrap();
+    for t in &targets[..close] {
+        w.execute(std::slice::from_ref(t)).unwrap();
+        assert_eq!(w.held(), None, "open fingers at {:.4} m hold nothing", w.state().gripper_width_m);
+    }
+    w.execute(&targets[close..close + 12]).unwrap();
+    assert_eq!(w.held().as_deref(), Some("cup"));
+    let z = w.objects()[0].box_base.center_m[2];
+    assert!(z > 0.15, "lifted: its centre at z = {z}");
 }

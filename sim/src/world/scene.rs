@@ -73,6 +73,8 @@ impl World {
                 pose: upright(spec.position_m, 0.0, spec.yaw_rad),
                 resting_on: None,
                 covered_by: None,
+                robot_contact_periods: 0,
+                released_at: None,
             });
         }
         let q = scene.robot_q_rad.unwrap_or(PANDA_READY_Q);

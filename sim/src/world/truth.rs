@@ -19,6 +19,8 @@ impl World {
                 resting_on: o.resting_on.map(|j| self.objects[j].spec.id.clone()),
                 held: self.held == Some(i),
                 covered_by: o.covered_by.map(|j| self.objects[j].spec.id.clone()),
+                robot_contact_periods: (self.config.kind == WorldKind::Physics).then_some(o.robot_contact_periods),
+                released_at_m: o.released_at.map(|p| [p.x, p.y, p.z]),
             })
             .collect()
     }

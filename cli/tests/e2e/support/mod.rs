@@ -19,6 +19,16 @@ pub fn gam_bin() -> PathBuf {
     PathBuf::from(env!("CARGO_BIN_EXE_gam"))
 }
 
+/// `gam` as a command, on the kinematic world unless the test's arguments say
+/// `--world` (`GAM_WORLD=kinematic`): these tests check orchestration, memory, faults
+/// and protocols, which the fast reference world shows as well as physics does; the
+/// physics world has its own tests (`physics_world.rs`, and `gam-sim`'s).
+pub fn gam_command() -> Command {
+    let mut c = Command::new(gam_bin());
+    c.env("GAM_WORLD", "kinematic");
+    c
+}
+
 /// A fresh directory path `gam-test-<name>-<pid>` under the temp dir (removed if it
 /// was there; not created).
 pub fn out_dir(name: &str) -> PathBuf {
@@ -29,7 +39,7 @@ pub fn out_dir(name: &str) -> PathBuf {
 
 /// Runs `gam <args>` to the end with warnings-only logs and returns its output.
 pub fn gam_output(args: &[&str]) -> std::process::Output {
-    match Command::new(gam_bin()).args(args).env("RUST_LOG", "warn").output() {
+    match gam_command().args(args).env("RUST_LOG", "warn").output() {
         Ok(o) => o,
         Err(e) => panic!("running {}: {e}", gam_bin().display()),
     }
@@ -67,7 +77,7 @@ impl Drop for ChildGuard {
 
 /// Starts `gam <args>` with its logs on this test's stderr.
 pub fn spawn_gam(args: &[&str]) -> ChildGuard {
-    let child = Command::new(gam_bin())
+    let child = gam_command()
         .args(args)
         .env("RUST_LOG", "info,zenoh=warn,k=warn")
         .stdin(Stdio::null())
@@ -174,7 +184,7 @@ pub fn eval_restore_layout(ns: &str, extra: &[&str], ports: &[u16], out: &std::p
     }
     args.extend(["--out".into(), out.display().to_string()]);
     let t = std::time::Instant::now();
-    let output = match Command::new(gam_bin()).args(&args).env("RUST_LOG", "warn").output() {
+    let output = match gam_command().args(&args).env("RUST_LOG", "warn").output() {
         Ok(o) => o,
         Err(e) => panic!("running {}: {e}", gam_bin().display()),
     };
