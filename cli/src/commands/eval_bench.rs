@@ -84,7 +84,8 @@ pub struct BenchEvalScalingArgs {
     pub out: PathBuf,
 }
 
-/// `gam eval`'s options as they are when none is given.
+/// `gam eval`'s options as they are when none is given (the world too: `GAM_WORLD`, else
+/// the default), for the built-in tasks.
 fn default_eval_args() -> Result<EvalArgs> {
     use clap::Parser as _;
     #[derive(clap::Parser)]
@@ -92,7 +93,9 @@ fn default_eval_args() -> Result<EvalArgs> {
         #[command(flatten)]
         eval: EvalArgs,
     }
-    Ok(Defaults::try_parse_from(["gam"])?.eval)
+    let mut args = Defaults::try_parse_from(["gam"])?.eval;
+    args.run.resolve_world(&load_scenarios(&[])?)?;
+    Ok(args)
 }
 
 /// `gam bench eval-scaling`: episodes per second of the four built-in tasks for each
