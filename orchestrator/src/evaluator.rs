@@ -29,7 +29,7 @@ use crate::episode::StepCause;
 use crate::layout::{Layout, ViewRenderer};
 
 mod mechanism;
-pub use mechanism::{diagnose, let_go, released_own, ABOVE_CONTAINER_MARGIN_M, KNOCKED_M, TOPPLED_RAD};
+pub use mechanism::{let_go, Attempt, ABOVE_CONTAINER_MARGIN_M, KNOCKED_M, TOPPLED_RAD};
 
 /// How far (metres) a destination point may land from the place asked for before the
 /// selection counts as wrong.
@@ -417,9 +417,11 @@ impl Evaluator for SimEvaluator {
         Ok(match check.achieved(&values, iteration) {
             Achieved::Yes => Verdict::judged(true, None),
             Achieved::No => {
-                let own = gam_scenarios::meaning::step_objects(step, &self.before);
-                let still_held = reply.objects.iter().any(|o| o.held && own.contains(&o.id));
-                Verdict { still_held, ..Verdict::judged(false, self.mechanism(world, step, &reply.objects).await?) }
+                let attempt = Attempt::new(step, &self.before, &reply.objects);
+                Verdict {
+                    still_held: attempt.still_held(),
+                    ..Verdict::judged(false, self.mechanism(world, &attempt).await?)
+                }
             }
             Achieved::WrongOrder => Verdict::judged(false, Some(StepCause::WrongOrder)),
         })
@@ -427,16 +429,11 @@ impl Evaluator for SimEvaluator {
 }
 
 impl SimEvaluator {
-    /// What the table shows made the attempt fail ([`diagnose`]); asks the world which
-    /// of the step's objects let go of are inside its container.
-    async fn mechanism(
-        &self,
-        world: &WorldClient,
-        step: &Step,
-        after: &[ObjectTruth],
-    ) -> Result<Option<StepCause>, EvaluatorError> {
-        let released = released_own(step, &self.before, after);
-        let inside: Vec<bool> = match gam_scenarios::meaning::step_container(step) {
+    /// What the table shows made the attempt fail ([`Attempt::diagnose`]); asks the
+    /// world which of the step's objects let go of are inside its container.
+    async fn mechanism(&self, world: &WorldClient, attempt: &Attempt<'_>) -> Result<Option<StepCause>, EvaluatorError> {
+        let released = attempt.released_own();
+        let inside: Vec<bool> = match gam_scenarios::meaning::step_container(attempt.step()) {
             Some(container) if !released.is_empty() => {
                 let predicates: Vec<Predicate> = released
                     .iter()
@@ -447,7 +444,7 @@ impl SimEvaluator {
             _ => Vec::new(),
         };
         let is_inside = |id: &str| released.iter().zip(&inside).any(|(r, v)| r == id && *v);
-        Ok(diagnose(step, &self.before, after, &is_inside))
+        Ok(attempt.diagnose(&is_inside))
     }
 }
 

@@ -18,7 +18,7 @@ pub fn in_container(all: &[ObjectTruth], o: &ObjectTruth) -> bool {
     // The chain is at most as long as the scene: a cycle (malformed truth) ends it.
     for _ in 0..all.len() {
         let Some(id) = cur else { return false };
-        let Some(s) = all.iter().find(|x| x.id == id) else { return false };
+        let Some(s) = by_id(all, id) else { return false };
         if s.kind.is_container() {
             return true;
         }
@@ -48,8 +48,13 @@ pub enum RightTarget<'a> {
     Unknown,
 }
 
+/// The object called `id` in `list`.
+pub fn by_id<'a>(list: &'a [ObjectTruth], id: &str) -> Option<&'a ObjectTruth> {
+    list.iter().find(|o| o.id == id)
+}
+
 fn find<'a>(list: &'a [ObjectTruth], id: Option<&str>) -> Option<&'a ObjectTruth> {
-    id.and_then(|id| list.iter().find(|o| o.id == id))
+    id.and_then(|id| by_id(list, id))
 }
 
 /// Base x, y of an object's centre (its box's): the footprint centre of an upright

@@ -8,7 +8,7 @@
 use gam_core::geometry::OrientedBox3;
 use gam_core::nalgebra::{Point3, UnitQuaternion, Vector3};
 use gam_core::wire::ObjectTruth;
-use gam_scenarios::meaning::{step_container, step_objects};
+use gam_scenarios::meaning::{by_id as find, step_container, step_objects};
 use gam_scenarios::Step;
 
 use crate::episode::StepCause;
@@ -31,10 +31,6 @@ fn up_axis(o: &ObjectTruth) -> Vector3<f64> {
 /// The angle (radians) between `o`'s up axis before and after.
 fn tilt_rad(before: &ObjectTruth, after: &ObjectTruth) -> f64 {
     up_axis(before).dot(&up_axis(after)).clamp(-1.0, 1.0).acos()
-}
-
-fn find<'a>(list: &'a [ObjectTruth], id: &str) -> Option<&'a ObjectTruth> {
-    list.iter().find(|o| o.id == id)
 }
 
 fn center(o: &ObjectTruth) -> Vector3<f64> {
@@ -61,52 +57,75 @@ pub fn let_go<'a>(before: &[ObjectTruth], after: &'a [ObjectTruth]) -> Vec<&'a O
         .collect()
 }
 
-/// The step's objects let go of during the attempt (not held now): the ones whose
-/// `inside` the step's container [`diagnose`] needs to know.
-pub fn released_own(step: &Step, before: &[ObjectTruth], after: &[ObjectTruth]) -> Vec<String> {
-    let own = step_objects(step, before);
-    let_go(before, after).into_iter().filter(|o| !o.held && own.contains(&o.id)).map(|o| o.id.clone()).collect()
+/// One failed attempt at a step: the truth `before` it and `after` it (objects settled),
+/// and the step's own objects (as they were before).
+#[derive(Debug)]
+pub struct Attempt<'a> {
+    step: &'a Step,
+    before: &'a [ObjectTruth],
+    after: &'a [ObjectTruth],
+    own: Vec<String>,
 }
 
-/// The mechanism that made an attempt at `step` fail, from the truth `before` the
-/// attempt and `after` it (objects settled); `inside(id)` says whether object `id` (one
-/// of [`released_own`]) is inside the step's container now. `None` when the truth shows
-/// no mechanism.
-pub fn diagnose(
-    step: &Step,
-    before: &[ObjectTruth],
-    after: &[ObjectTruth],
-    inside: &dyn Fn(&str) -> bool,
-) -> Option<StepCause> {
-    let grasped = let_go(before, after);
-    let container = step_container(step);
-    if let Some(c) = container.and_then(|c| find(before, c)) {
-        let outside = released_own(step, before, after).iter().any(|id| {
-            !inside(id) && find(after, id).and_then(|o| o.released_at_m).is_some_and(|p| above(&c.box_base, p))
-        });
-        if outside {
-            return Some(StepCause::DroppedOutside);
+impl<'a> Attempt<'a> {
+    pub fn new(step: &'a Step, before: &'a [ObjectTruth], after: &'a [ObjectTruth]) -> Self {
+        Self { step, before, after, own: step_objects(step, before) }
+    }
+
+    pub fn step(&self) -> &'a Step {
+        self.step
+    }
+
+    /// Whether one of the step's objects is still in the fingers.
+    pub fn still_held(&self) -> bool {
+        self.after.iter().any(|o| o.held && self.own.contains(&o.id))
+    }
+
+    /// The step's objects let go of during the attempt (not held now): the ones whose
+    /// `inside` the step's container [`Attempt::diagnose`] needs to know.
+    pub fn released_own(&self) -> Vec<String> {
+        let_go(self.before, self.after)
+            .into_iter()
+            .filter(|o| !o.held && self.own.contains(&o.id))
+            .map(|o| o.id.clone())
+            .collect()
+    }
+
+    /// The mechanism that made the attempt fail; `inside(id)` says whether object `id`
+    /// (one of [`Attempt::released_own`]) is inside the step's container now. `None`
+    /// when the truth shows no mechanism.
+    pub fn diagnose(&self, inside: &dyn Fn(&str) -> bool) -> Option<StepCause> {
+        let (before, after) = (self.before, self.after);
+        let grasped = let_go(before, after);
+        let container = step_container(self.step);
+        if let Some(c) = container.and_then(|c| find(before, c)) {
+            let outside = self.released_own().iter().any(|id| {
+                !inside(id) && find(after, id).and_then(|o| o.released_at_m).is_some_and(|p| above(&c.box_base, p))
+            });
+            if outside {
+                return Some(StepCause::DroppedOutside);
+            }
         }
+        let mut watched: Vec<&str> = grasped.iter().map(|o| o.id.as_str()).collect();
+        watched.extend(container);
+        let toppled = watched.iter().any(|id| match (find(before, id), find(after, id)) {
+            (Some(b), Some(a)) => !a.held && tilt_rad(b, a) > TOPPLED_RAD,
+            _ => false,
+        });
+        if toppled {
+            return Some(StepCause::Toppled);
+        }
+        let knocked = after.iter().any(|a| {
+            let Some(b) = find(before, &a.id) else { return false };
+            // What the attempt held moved on purpose; anything else the robot moved, the
+            // step's own object included when it was pushed away instead of grasped, was
+            // knocked.
+            let meant = grasped.iter().any(|g| g.id == a.id);
+            let touched = matches!((b.robot_contact_periods, a.robot_contact_periods), (Some(x), Some(y)) if y > x);
+            !meant && touched && (center(a) - center(b)).norm() > KNOCKED_M
+        });
+        knocked.then_some(StepCause::Knocked)
     }
-    let mut watched: Vec<&str> = grasped.iter().map(|o| o.id.as_str()).collect();
-    watched.extend(container);
-    let toppled = watched.iter().any(|id| match (find(before, id), find(after, id)) {
-        (Some(b), Some(a)) => !a.held && tilt_rad(b, a) > TOPPLED_RAD,
-        _ => false,
-    });
-    if toppled {
-        return Some(StepCause::Toppled);
-    }
-    let knocked = after.iter().any(|a| {
-        let Some(b) = find(before, &a.id) else { return false };
-        // What the attempt held moved on purpose; anything else the robot moved, the
-        // step's own object included when it was pushed away instead of grasped, was
-        // knocked.
-        let meant = grasped.iter().any(|g| g.id == a.id);
-        let touched = matches!((b.robot_contact_periods, a.robot_contact_periods), (Some(x), Some(y)) if y > x);
-        !meant && touched && (center(a) - center(b)).norm() > KNOCKED_M
-    });
-    knocked.then_some(StepCause::Knocked)
 }
 
 #[cfg(test)]
@@ -176,12 +195,12 @@ mod tests {
         let mut after = scene();
         after[0].box_base.center_m = [0.59, 0.2, 0.02];
         after[0].released_at_m = Some([0.52, 0.21, 0.12]);
-        assert_eq!(diagnose(&step(), &before, &after, &|_| false), Some(StepCause::DroppedOutside));
+        assert_eq!(Attempt::new(&step(), &before, &after).diagnose(&|_| false), Some(StepCause::DroppedOutside));
         // Inside after all (the step failed for another reason): not this mechanism.
-        assert_eq!(diagnose(&step(), &before, &after, &|id| id == "red"), None);
+        assert_eq!(Attempt::new(&step(), &before, &after).diagnose(&|id| id == "red"), None);
         // Let go of far from the bowl: not this mechanism (and nothing else either).
         after[0].released_at_m = Some([0.3, -0.2, 0.12]);
-        assert_eq!(diagnose(&step(), &before, &after, &|_| false), None);
+        assert_eq!(Attempt::new(&step(), &before, &after).diagnose(&|_| false), None);
     }
 
     #[test]
@@ -192,11 +211,11 @@ mod tests {
         after[0].released_at_m = Some([0.42, 0.05, 0.15]);
         let h = std::f64::consts::FRAC_1_SQRT_2;
         after[0].pose.rotation_wxyz = [h, h, 0.0, 0.0];
-        assert_eq!(diagnose(&step(), &before, &after, &|_| false), Some(StepCause::Toppled));
+        assert_eq!(Attempt::new(&step(), &before, &after).diagnose(&|_| false), Some(StepCause::Toppled));
         // Turned 30 degrees: not toppled.
         let (s, c) = (15f64.to_radians().sin(), 15f64.to_radians().cos());
         after[0].pose.rotation_wxyz = [c, s, 0.0, 0.0];
-        assert_eq!(diagnose(&step(), &before, &after, &|_| false), None);
+        assert_eq!(Attempt::new(&step(), &before, &after).diagnose(&|_| false), None);
     }
 
     #[test]
@@ -205,16 +224,16 @@ mod tests {
         let mut after = scene();
         after[2].box_base.center_m = [0.5, -0.14, 0.02];
         // Moved 4 cm, not touched by the robot (pushed by something else): not knocked.
-        assert_eq!(diagnose(&step(), &before, &after, &|_| false), None);
+        assert_eq!(Attempt::new(&step(), &before, &after).diagnose(&|_| false), None);
         after[2].robot_contact_periods = Some(3);
-        assert_eq!(diagnose(&step(), &before, &after, &|_| false), Some(StepCause::Knocked));
+        assert_eq!(Attempt::new(&step(), &before, &after).diagnose(&|_| false), Some(StepCause::Knocked));
         // Touched but moved 2 cm: not knocked.
         after[2].box_base.center_m = [0.5, -0.12, 0.02];
-        assert_eq!(diagnose(&step(), &before, &after, &|_| false), None);
+        assert_eq!(Attempt::new(&step(), &before, &after).diagnose(&|_| false), None);
         // A world without contacts cannot tell.
         after[2].box_base.center_m = [0.5, -0.2, 0.02];
         after[2].robot_contact_periods = None;
-        assert_eq!(diagnose(&step(), &before, &after, &|_| false), None);
+        assert_eq!(Attempt::new(&step(), &before, &after).diagnose(&|_| false), None);
     }
 
     #[test]
@@ -223,8 +242,16 @@ mod tests {
         let mut after = scene();
         after[0].box_base.center_m = [0.45, 0.0, 0.02];
         after[0].robot_contact_periods = Some(5);
-        assert_eq!(diagnose(&step(), &before, &after, &|_| false), Some(StepCause::Knocked), "pushed, never held");
+        assert_eq!(
+            Attempt::new(&step(), &before, &after).diagnose(&|_| false),
+            Some(StepCause::Knocked),
+            "pushed, never held"
+        );
         after[0].released_at_m = Some([0.3, -0.2, 0.1]);
-        assert_eq!(diagnose(&step(), &before, &after, &|_| false), None, "held and let go of: moved on purpose");
+        assert_eq!(
+            Attempt::new(&step(), &before, &after).diagnose(&|_| false),
+            None,
+            "held and let go of: moved on purpose"
+        );
     }
 }

@@ -21,8 +21,12 @@ mod shapes;
 
 pub use shapes::{default_friction, default_mass_kg, default_restitution, FRICTION_RANGE, MASS_RANGE_KG};
 
-/// Physics steps per simulated second (pybullet's default rate).
-pub const PHYSICS_RATE_HZ: f64 = 240.0;
+/// Physics steps per simulated second: 12 per 0.1 s control period, each solved in 4
+/// substeps (rapier's soft-constraint solver), so contacts and the finger motors are
+/// resolved 480 times a second. Half of pybullet's default step rate (240 Hz, one solve
+/// each): measured on the default suite, the step completion is the same within a few
+/// trials either way, and the eval takes a quarter less time.
+pub const PHYSICS_RATE_HZ: f64 = 120.0;
 /// The largest squeezing force of each finger motor, newtons (the Franka Hand's continuous
 /// grasping force).
 pub const FINGER_MAX_FORCE_N: f64 = 70.0;
@@ -512,16 +516,8 @@ impl Physics {
     }
 
     /// The measured opening: the sum of both fingers' displacements from closed.
-    pub fn gripper_width_m(&self, robot: &mut RobotModel, q_rad: &[f64; ARM_DOF]) -> f64 {
-        let tcp_inv = robot.tcp_pose(q_rad).inverse();
-        self.fingers
-            .iter()
-            .filter_map(|f| {
-                let b = self.world.bodies.get(f.body)?;
-                let p = (tcp_inv * from_pose(b.position())).translation.vector;
-                Some((p - f.p0_tcp).dot(&f.axis_tcp).max(0.0))
-            })
-            .sum()
+    pub fn gripper_width_m(&self) -> f64 {
+        self.fingers.iter().filter_map(|f| self.finger_opening_m(f)).sum()
     }
 
     /// `T_base_shape` of every finger shape, by its index in `posed_shapes`.

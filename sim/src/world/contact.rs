@@ -168,19 +168,7 @@ impl World {
 
     /// The object's width along the closing axis (TCP y).
     pub(super) fn object_width_across(&self, i: usize, tcp: &Isometry3<f64>) -> f64 {
-        let o = &self.objects[i];
-        let y = tcp.rotation * Vector3::y();
-        if o.is_round() && o.spec.kind != ObjectKind::Ball {
-            // Upright round objects: the diameter, whatever the approach.
-            return o.spec.size_m[0];
-        }
-        if o.spec.kind == ObjectKind::Ball {
-            return o.spec.size_m[0];
-        }
-        let r = o.pose.rotation;
-        let h = Vector3::from(o.spec.size_m) * 0.5;
-        let axes = [r * Vector3::x(), r * Vector3::y(), r * Vector3::z()];
-        2.0 * (0..3).map(|k| h[k] * axes[k].dot(&y).abs()).sum::<f64>()
+        2.0 * self.objects[i].half_extent_along(&(tcp.rotation * Vector3::y()))
     }
 
     /// The object the pads would close on at opening `width_m`: it must fit between
@@ -197,30 +185,17 @@ impl World {
             if w >= width_m - 1e-4 {
                 continue;
             }
-            let centre = o.pose * Point3::new(0.0, 0.0, 0.5 * o.height());
-            let local = tcp.inverse_transform_point(&centre);
+            let local = tcp.inverse_transform_point(&o.centre());
             // Fits between the open fingers.
             if local.y.abs() + 0.5 * w > 0.5 * width_m {
                 continue;
             }
             // Overlaps the pads across the closing direction.
-            let h = Vector3::from(o.spec.size_m) * 0.5;
-            let r = o.pose.rotation;
-            let axes = [r * Vector3::x(), r * Vector3::y(), r * Vector3::z()];
-            let half_along = |dir: &Vector3<f64>| -> f64 {
-                if o.is_round() && o.spec.kind != ObjectKind::Ball {
-                    // Upright cylinder: radius sideways, half-height along z.
-                    let zc = (r * Vector3::z()).dot(dir).abs();
-                    o.radius() * (1.0 - zc * zc).max(0.0).sqrt() + h.z * zc
-                } else {
-                    (0..3).map(|k| h[k] * axes[k].dot(dir).abs()).sum()
-                }
-            };
-            if local.x.abs() > half_along(&x_axis) + PAD_HALF_DEPTH_M {
+            if local.x.abs() > o.half_extent_along(&x_axis) + PAD_HALF_DEPTH_M {
                 continue;
             }
             // Overlaps the pads along the approach axis.
-            let hz = half_along(&z_axis);
+            let hz = o.half_extent_along(&z_axis);
             let lo = (local.z - hz).max(-PAD_BEHIND_TCP_M);
             let hi = (local.z + hz).min(FINGERTIP_PAST_TCP_M);
             if hi - lo < MIN_PAD_OVERLAP_M {

@@ -122,7 +122,7 @@ impl World {
             let o = &mut self.objects[h];
             o.released_at = Some(o.pose * Point3::new(0.0, 0.0, 0.5 * o.spec.size_m[2]));
         }
-        self.gripper_width_m = physics.gripper_width_m(&mut self.config.robot, &self.q_rad);
+        self.gripper_width_m = physics.gripper_width_m();
         if let Some(h) = self.held {
             let tcp = self.config.robot.tcp_pose(&self.q_rad);
             self.T_tcp_held = tcp.inverse() * self.objects[h].pose;

@@ -171,7 +171,7 @@ impl Obj {
     /// Its lowest point's height: the footprint's for an upright object, whatever it
     /// touches the table with for one that has tipped over or rolled.
     fn bottom_z(&self) -> f64 {
-        self.centre().z - self.half_height_along(&Vector3::z())
+        self.centre().z - self.half_extent_along(&Vector3::z())
     }
 
     /// Its centre's x, y: the footprint centre for an upright object.
@@ -186,7 +186,7 @@ impl Obj {
     }
 
     /// How far its shape reaches from its centre along the unit direction `dir`.
-    fn half_height_along(&self, dir: &Vector3<f64>) -> f64 {
+    fn half_extent_along(&self, dir: &Vector3<f64>) -> f64 {
         let h = Vector3::from(self.spec.size_m) * 0.5;
         let r = self.pose.rotation;
         match self.spec.kind {
