@@ -121,15 +121,24 @@ pub trait Evaluator: Send + Sync {
         Ok(None)
     }
 
-    /// Whether scored step `iteration` of `step` is completed now, and why not (the
-    /// order rule, a mechanism the truth shows, a person's choice).
+    /// Whether scored iteration `at` of `step` is completed now, and why not (the order
+    /// rule, a mechanism the truth shows, a person's choice).
     async fn score(
         &self,
         world: &WorldClient,
         trial: &Trial,
         step: &Step,
-        iteration: u32,
+        at: Iteration,
     ) -> Result<Verdict, EvaluatorError>;
+}
+
+/// Which scored iteration of a step is scored: its index (0 for a step that does not
+/// repeat) and how many of the step's earlier iterations were achieved (a count rule asks
+/// for one more object than those).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Iteration {
+    pub index: u32,
+    pub achieved_before: u32,
 }
 
 /// An evaluator's word on a step.
@@ -394,7 +403,7 @@ impl Evaluator for SimEvaluator {
         world: &WorldClient,
         trial: &Trial,
         step: &Step,
-        iteration: u32,
+        at: Iteration,
     ) -> Result<Verdict, EvaluatorError> {
         let check = StepCheck::new(trial, step, &self.start).map_err(EvaluatorError::Rule)?;
         let reply = world.truth(&check.predicates).await?;
@@ -414,7 +423,7 @@ impl Evaluator for SimEvaluator {
                 },
             }));
         }
-        Ok(match check.achieved(&values, iteration) {
+        Ok(match check.achieved(&values, at.achieved_before) {
             Achieved::Yes => Verdict::judged(true, None),
             Achieved::No => {
                 let attempt = Attempt::new(step, &self.before, &reply.objects);
@@ -433,7 +442,7 @@ impl SimEvaluator {
     /// world which of the step's objects let go of are inside its container.
     async fn mechanism(&self, world: &WorldClient, attempt: &Attempt<'_>) -> Result<Option<StepCause>, EvaluatorError> {
         let released = attempt.released_own();
-        let inside: Vec<bool> = match gam_scenarios::meaning::step_container(attempt.step()) {
+        let inside: Vec<bool> = match attempt.container() {
             Some(container) if !released.is_empty() => {
                 let predicates: Vec<Predicate> = released
                     .iter()
@@ -509,12 +518,12 @@ impl Evaluator for OperatorEvaluator {
         _world: &WorldClient,
         trial: &Trial,
         step: &Step,
-        iteration: u32,
+        at: Iteration,
     ) -> Result<Verdict, EvaluatorError> {
         let request = LabelRequest {
             episode: crate::episode::episode_id(&trial.task, trial.variant, trial.trial),
             step: match step.repeat_max {
-                Some(_) => format!("{}#{}", step.id, iteration + 1),
+                Some(_) => format!("{}#{}", step.id, at.index + 1),
                 None => step.id.clone(),
             },
             operation: step.operation.clone(),
@@ -569,7 +578,7 @@ mod tests {
         let trial = scenario.trial(variant, 0, scenario.trial_seed(0, variant, 0)).unwrap();
         let mut evaluator = SimEvaluator::default();
         evaluator.begin_episode(&world).await.unwrap();
-        let err = evaluator.score(&world, &trial, &trial.steps[0], 0).await.unwrap_err().to_string();
+        let err = evaluator.score(&world, &trial, &trial.steps[0], Iteration::default()).await.unwrap_err().to_string();
         assert!(err.contains("sim/truth") && err.contains("values") && err.contains("0 values for"), "{err}");
     }
 }

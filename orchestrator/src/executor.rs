@@ -25,7 +25,7 @@ use gam_planners::{ContextFrame, Planner, SelectRequest};
 use gam_scenarios::{Context, EventTime, OnFailure, Step, Trial};
 
 use crate::episode::{EpisodeLine, StepCause, StepLine, EPISODE_LINE_VERSION};
-use crate::evaluator::Evaluator;
+use crate::evaluator::{Evaluator, Iteration};
 
 /// The components an episode runs with.
 pub struct Components {
@@ -332,13 +332,15 @@ async fn run_episode_in(
         apply_events(c, trial, &episode_id, &EventTime::BeforeStep(step.id.clone()), stream, &before).await?;
         let mut all_ok = true;
         let mut planner_said_none = false;
+        let mut achieved_before = 0;
         for k in 0..step.scored_count() {
             let id = scored_id(step, k);
+            let at = Iteration { index: k, achieved_before };
             let (completed, cause, attempts) = if planner_said_none {
                 // "Until none": later iterations are scored by the truth alone.
                 let v = c
                     .evaluator
-                    .score(&c.world, trial, step, k)
+                    .score(&c.world, trial, step, at)
                     .await
                     .map_err(|e| EpisodeError::Evaluator(e.to_string()))?;
                 log_label(stream, &id, v.label.as_ref());
@@ -346,14 +348,14 @@ async fn run_episode_in(
             } else {
                 scored.attempts = 0;
                 let r =
-                    run_step(StepAt { trial, step, id: &id, iteration: k }, c, stream, &objects, &mut scored.attempts)
-                        .await?;
+                    run_step(StepAt { trial, step, id: &id, at }, c, stream, &objects, &mut scored.attempts).await?;
                 if r.1 == Some(StepCause::PlannerNone) && step.repeat_max.is_some() {
                     planner_said_none = true;
                 }
                 r
             };
             let completed = completed && cause.is_none();
+            achieved_before += u32::from(completed);
             stream.log(Entry::StepOutcome {
                 step: id.clone(),
                 completed,
@@ -462,12 +464,12 @@ fn scored_id(step: &Step, k: u32) -> String {
 }
 
 /// One scored step: select, reinit, skill (with retries), evaluate.
-/// The scored step `run_step` runs: `iteration` of `step` of `trial`, scored as `id`.
+/// The scored step `run_step` runs: iteration `at` of `step` of `trial`, scored as `id`.
 struct StepAt<'a> {
     trial: &'a Trial,
     step: &'a Step,
     id: &'a str,
-    iteration: u32,
+    at: Iteration,
 }
 
 async fn run_step(
@@ -477,7 +479,7 @@ async fn run_step(
     objects: &[ObjectDescription],
     sent: &mut u32,
 ) -> Result<(bool, Option<StepCause>, u32), EpisodeError> {
-    let StepAt { trial, step, id, iteration } = at;
+    let StepAt { trial, step, id, at } = at;
     let mut attempts = 0;
     let mut last_cause = None;
     while attempts < step.attempts {
@@ -657,11 +659,8 @@ async fn run_step(
             }
         };
         stream.log(Entry::SkillResult { step: id.into(), result: result.clone() });
-        let verdict = c
-            .evaluator
-            .score(&c.world, trial, step, iteration)
-            .await
-            .map_err(|e| EpisodeError::Evaluator(e.to_string()))?;
+        let verdict =
+            c.evaluator.score(&c.world, trial, step, at).await.map_err(|e| EpisodeError::Evaluator(e.to_string()))?;
         log_label(stream, id, verdict.label.as_ref());
         if verdict.completed {
             return Ok((true, None, attempts));

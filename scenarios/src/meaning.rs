@@ -180,7 +180,8 @@ pub fn cups(now: &[ObjectTruth]) -> impl Iterator<Item = &ObjectTruth> {
 pub struct StepCheck {
     /// Ask the world these, in order.
     pub predicates: Vec<Predicate>,
-    /// Ranges of `predicates` of which more than `iteration` must hold ("n of these").
+    /// Ranges of `predicates` of which more must hold than the step's iterations achieved
+    /// before this one ("one more of these").
     count_groups: Vec<(usize, usize)>,
     /// Where the trial's uncover order starts in `predicates` (one `covered` per block).
     order_index: usize,
@@ -258,15 +259,18 @@ impl StepCheck {
         })
     }
 
-    /// Whether scored iteration `iteration` of the step is achieved, given the world's
-    /// `values` for [`StepCheck::predicates`] (missing values count as false).
-    pub fn achieved(&self, values: &[bool], iteration: u32) -> Achieved {
+    /// Whether an iteration of the step is achieved, given the world's `values` for
+    /// [`StepCheck::predicates`] (missing values count as false); `achieved_before` is how
+    /// many earlier iterations of the step were achieved. A count rule asks for one object
+    /// more than those: each iteration must add its own, and one that failed (an object
+    /// that slipped onto the floor) does not fail the iterations after it.
+    pub fn achieved(&self, values: &[bool], achieved_before: u32) -> Achieved {
         let v = |i: usize| values.get(i).copied().unwrap_or(false);
         let grouped = |i: usize| self.count_groups.iter().any(|(a, b)| (*a..*b).contains(&i));
         let mut ok = (0..self.order_index).all(|i| grouped(i) || v(i));
         for (a, b) in &self.count_groups {
             let n = (*a..*b).filter(|i| v(*i)).count();
-            ok &= n > iteration as usize;
+            ok &= n > achieved_before as usize;
         }
         for (k, b) in self.uncovered.iter().enumerate() {
             if v(self.uncovered_index + k) {
@@ -385,6 +389,24 @@ mod tests {
             tolerance_m: 0.03
         }));
         assert_eq!(placement_target(&t, &t.steps[0], &[]).unwrap().tolerance_m, 0.03);
+    }
+
+    /// clear_the_table: each iteration must add one object to the bin, and an iteration
+    /// that failed (its object slipped onto the table) does not fail the ones after it.
+    #[test]
+    fn a_count_rule_asks_one_more_than_the_iterations_achieved_before() {
+        let t = builtin_trial("clear_the_table");
+        let check = StepCheck::new(&t, &t.steps[0], &[]).unwrap();
+        assert_eq!(check.predicates.len(), 3, "one `inside` per object: {:?}", check.predicates);
+        let one_in = [false, true, false];
+        assert_eq!(check.achieved(&[false; 3], 0), Achieved::No);
+        assert_eq!(check.achieved(&one_in, 0), Achieved::Yes, "the first object in");
+        assert_eq!(check.achieved(&one_in, 1), Achieved::No, "the next attempt added none");
+        assert_eq!(check.achieved(&[true, true, false], 1), Achieved::Yes);
+        // Iteration 2 after iteration 1 failed: its object is the first in the bin.
+        assert_eq!(check.achieved(&one_in, 0), Achieved::Yes);
+        assert_eq!(check.achieved(&[true; 3], 2), Achieved::Yes);
+        assert_eq!(check.achieved(&[true, true], 2), Achieved::No, "a missing value counts as false");
     }
 
     #[test]

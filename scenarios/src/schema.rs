@@ -220,7 +220,8 @@ pub enum SuccessDecl {
     /// The step's placed object (its `object` target) rests within `tolerance_m` of the
     /// step's destination spot (its `start_position` or `free_spot` target).
     PlacedNear { tolerance_m: f64 },
-    /// At least as many of the objects as this iteration's number are inside the container.
+    /// More of the objects are inside the container than the step's iterations achieved
+    /// before this one (each iteration adds one).
     InsideCount {
         #[schemars(with = "Vec<String>")]
         objects: Vec<Spanned<String>>,

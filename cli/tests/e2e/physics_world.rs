@@ -1,6 +1,6 @@
 //! The physics world through `gam eval --world physics`: two runs with the same seed give
 //! the same bytes, the report names the world, and a run directory of one world is not
-//! resumed with the other.
+//! resumed with the other; a count rule scores each iteration on its own object.
 
 use std::path::Path;
 
@@ -92,4 +92,47 @@ fn the_default_world_is_physics_and_a_scenario_may_pin_one() {
     let at = format!("{}:4", pinned.display());
     assert!(err.contains(&at) && err.contains("kinematic") && err.contains("physics"), "{err}");
     let _ = std::fs::remove_file(pinned);
+}
+
+/// clear_the_table's first ID trial (seed 0, the default vision pipeline, physics): the
+/// first iteration's block slips out of the fingers onto the table, and the two after it
+/// each put their own object in the bin. The count rule asks each iteration for one more
+/// object than the iterations achieved before it, so those two count.
+#[test]
+fn a_slipped_iteration_does_not_fail_the_ones_after_it() {
+    let task = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/tasks/clear_the_table.toml");
+    let out = out_dir("physics-clear");
+    let o = gam(&[
+        "eval",
+        &task.display().to_string(),
+        "--trials-id",
+        "1",
+        "--trials-ood",
+        "0",
+        "--seed",
+        "0",
+        "--world",
+        "physics",
+        "--out",
+        &out.display().to_string(),
+    ]);
+    ok(&o, "clear_the_table on physics");
+    let line: serde_json::Value =
+        serde_json::from_str(std::fs::read_to_string(out.join("episodes.jsonl")).unwrap().lines().next().unwrap())
+            .unwrap();
+    let steps: Vec<(String, bool, Option<String>)> = line["steps"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| (s["id"].as_str().unwrap().to_owned(), s["completed"] == true, s["cause"].as_str().map(str::to_owned)))
+        .collect();
+    assert_eq!(
+        steps,
+        [
+            ("clear#1".to_owned(), false, Some("slipped".to_owned())),
+            ("clear#2".to_owned(), true, None),
+            ("clear#3".to_owned(), true, None),
+        ],
+        "{line}"
+    );
 }

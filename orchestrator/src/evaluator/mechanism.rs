@@ -58,22 +58,31 @@ pub fn let_go<'a>(before: &[ObjectTruth], after: &'a [ObjectTruth]) -> Vec<&'a O
 }
 
 /// One failed attempt at a step: the truth `before` it and `after` it (objects settled),
-/// and the step's own objects (as they were before).
+/// the step's own objects (as they were before), and what the attempt let go of, read
+/// once.
 #[derive(Debug)]
 pub struct Attempt<'a> {
-    step: &'a Step,
     before: &'a [ObjectTruth],
     after: &'a [ObjectTruth],
     own: Vec<String>,
+    container: Option<&'a str>,
+    /// The objects the attempt had in its fingers ([`let_go`]).
+    grasped: Vec<&'a ObjectTruth>,
+    /// The step's own objects among them that are not held now.
+    released_own: Vec<String>,
 }
 
 impl<'a> Attempt<'a> {
     pub fn new(step: &'a Step, before: &'a [ObjectTruth], after: &'a [ObjectTruth]) -> Self {
-        Self { step, before, after, own: step_objects(step, before) }
+        let own = step_objects(step, before);
+        let grasped = let_go(before, after);
+        let released_own = grasped.iter().filter(|o| !o.held && own.contains(&o.id)).map(|o| o.id.clone()).collect();
+        Self { before, after, own, container: step_container(step), grasped, released_own }
     }
 
-    pub fn step(&self) -> &'a Step {
-        self.step
+    /// The step's container, when its success rule names one.
+    pub fn container(&self) -> Option<&'a str> {
+        self.container
     }
 
     /// Whether one of the step's objects is still in the fingers.
@@ -83,23 +92,17 @@ impl<'a> Attempt<'a> {
 
     /// The step's objects let go of during the attempt (not held now): the ones whose
     /// `inside` the step's container [`Attempt::diagnose`] needs to know.
-    pub fn released_own(&self) -> Vec<String> {
-        let_go(self.before, self.after)
-            .into_iter()
-            .filter(|o| !o.held && self.own.contains(&o.id))
-            .map(|o| o.id.clone())
-            .collect()
+    pub fn released_own(&self) -> &[String] {
+        &self.released_own
     }
 
     /// The mechanism that made the attempt fail; `inside(id)` says whether object `id`
     /// (one of [`Attempt::released_own`]) is inside the step's container now. `None`
     /// when the truth shows no mechanism.
     pub fn diagnose(&self, inside: &dyn Fn(&str) -> bool) -> Option<StepCause> {
-        let (before, after) = (self.before, self.after);
-        let grasped = let_go(before, after);
-        let container = step_container(self.step);
+        let (before, after, grasped, container) = (self.before, self.after, &self.grasped, self.container);
         if let Some(c) = container.and_then(|c| find(before, c)) {
-            let outside = self.released_own().iter().any(|id| {
+            let outside = self.released_own.iter().any(|id| {
                 !inside(id) && find(after, id).and_then(|o| o.released_at_m).is_some_and(|p| above(&c.box_base, p))
             });
             if outside {
