@@ -6,6 +6,7 @@ use clap::{Parser, Subcommand};
 mod bus_args;
 mod commands;
 mod help;
+mod memory;
 
 #[derive(Debug, Parser)]
 #[command(name = "gam", version, about = "Run the Grounded Action Model as a long-horizon robot system")]

@@ -197,6 +197,8 @@ impl Progress for Bar {
 
     fn finished(&mut self, _worker: Option<usize>, _line: &EpisodeLine) {
         self.bar.inc(1);
+        // The episode's frames are freed: give their pages back (see `memory.rs`).
+        crate::memory::trim();
     }
 
     fn idle(&mut self, worker: usize) {

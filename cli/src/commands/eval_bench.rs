@@ -27,7 +27,7 @@ pub struct BenchRecordArgs {
 #[allow(clippy::print_stdout)]
 pub fn bench_record(args: BenchRecordArgs) -> Result<()> {
     let scenarios = load_scenarios(&[])?;
-    let defaults = default_eval_args()?;
+    let defaults = default_eval_args(&scenarios)?;
     let run = defaults.run.clone();
     let mut walls = Vec::new();
     for (label, record) in [("plain", false), ("recorded", true)] {
@@ -85,8 +85,8 @@ pub struct BenchEvalScalingArgs {
 }
 
 /// `gam eval`'s options as they are when none is given (the world too: `GAM_WORLD`, else
-/// the default), for the built-in tasks.
-fn default_eval_args() -> Result<EvalArgs> {
+/// the default), for `scenarios` (the built-in tasks).
+fn default_eval_args(scenarios: &[gam_scenarios::Scenario]) -> Result<EvalArgs> {
     use clap::Parser as _;
     #[derive(clap::Parser)]
     struct Defaults {
@@ -94,7 +94,7 @@ fn default_eval_args() -> Result<EvalArgs> {
         eval: EvalArgs,
     }
     let mut args = Defaults::try_parse_from(["gam"])?.eval;
-    args.run.resolve_world(&load_scenarios(&[])?)?;
+    args.run.resolve_world(scenarios)?;
     Ok(args)
 }
 
@@ -106,8 +106,8 @@ fn default_eval_args() -> Result<EvalArgs> {
 /// they put on episodes/s with every core busy.
 #[allow(clippy::print_stdout)]
 pub fn bench_eval_scaling(args: BenchEvalScalingArgs) -> Result<()> {
-    let defaults = default_eval_args()?;
     let scenarios = load_scenarios(&[])?;
+    let defaults = default_eval_args(&scenarios)?;
     let cores = std::thread::available_parallelism().map_or(1, std::num::NonZeroUsize::get);
     let standin = Standin {
         name: "standin".into(),
@@ -199,6 +199,8 @@ pub struct BenchSoakArgs {
 #[derive(Debug, Clone, Copy)]
 struct ProcessSample {
     rss_kb: Option<u64>,
+    /// The allocator's bytes in use and from the system (glibc).
+    heap: Option<crate::memory::Heap>,
     fds: Option<usize>,
     sockets: Option<usize>,
     threads: Option<u64>,
@@ -219,6 +221,7 @@ impl ProcessSample {
         });
         Self {
             rss_kb: field("VmRSS:"),
+            heap: crate::memory::heap(),
             // Less the one `read_dir` itself holds open.
             fds: links.as_ref().map(|l| l.len().saturating_sub(1)),
             sockets: links.as_ref().map(|l| l.iter().filter(|p| p.starts_with("socket:")).count()),
@@ -242,8 +245,8 @@ pub fn bench_soak(args: BenchSoakArgs) -> Result<()> {
     use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
     use std::sync::{Arc, Mutex};
     anyhow::ensure!(args.episodes > 0 && args.sample_every > 0, "--episodes and --sample-every must be at least 1");
-    let defaults = default_eval_args()?;
     let scenarios = load_scenarios(&[])?;
+    let defaults = default_eval_args(&scenarios)?;
     let per_round = gam_orchestrator::suite::plan(&scenarios, None, None).len();
     anyhow::ensure!(per_round > 0, "the default suite has no episodes");
     let run = defaults.run.clone();
@@ -327,12 +330,15 @@ pub fn bench_soak(args: BenchSoakArgs) -> Result<()> {
     let samples = samples.lock().map(|s| s.clone()).unwrap_or_default();
     let show = |v: Option<u64>| v.map_or_else(|| "n/a".to_owned(), |v| v.to_string());
     println!("soak: {done} episodes in {:.1} s, one process", started.elapsed().as_secs_f64());
-    println!("| episodes | RSS MB | open fds | sockets | threads |");
-    println!("|---|---|---|---|---|");
+    let mb = |b: u64| format!("{:.1}", b as f64 / (1024.0 * 1024.0));
+    println!("| episodes | RSS MB | heap in use MB | heap from the system MB | open fds | sockets | threads |");
+    println!("|---|---|---|---|---|---|---|");
     for (n, s) in &samples {
         println!(
-            "| {n} | {} | {} | {} | {} |",
+            "| {n} | {} | {} | {} | {} | {} | {} |",
             s.rss_kb.map_or_else(|| "n/a".to_owned(), |kb| format!("{:.1}", kb as f64 / 1024.0)),
+            s.heap.map_or_else(|| "n/a".to_owned(), |h| mb(h.in_use_bytes)),
+            s.heap.map_or_else(|| "n/a".to_owned(), |h| mb(h.system_bytes)),
             show(s.fds.map(|v| v as u64)),
             show(s.sockets.map(|v| v as u64)),
             show(s.threads)
@@ -342,6 +348,25 @@ pub fn bench_soak(args: BenchSoakArgs) -> Result<()> {
         if let (Some(a), Some(b)) = (first.rss_kb, last.rss_kb) {
             let growth = (b as f64 / a.max(1) as f64 - 1.0) * 100.0;
             println!("RSS from episode {n0} to {n1}: {growth:+.1}% (target: under 10%)");
+            // The last sample may fall between rounds, when a round's threads and buffers
+            // are gone: the highest one says what a round holds at worst.
+            if let Some((n_max, kb_max)) =
+                samples.iter().filter_map(|(n, s)| s.rss_kb.map(|kb| (*n, kb))).max_by_key(|(_, kb)| *kb)
+            {
+                let over = (kb_max as f64 / a.max(1) as f64 - 1.0) * 100.0;
+                println!(
+                    "highest RSS: {:.1} MB at episode {n_max}, {over:+.1}% over episode {n0}",
+                    kb_max as f64 / 1024.0
+                );
+            }
+        }
+        if let (Some(h0), Some(h1)) = (first.heap, last.heap) {
+            let growth = (h1.in_use_bytes as f64 / h0.in_use_bytes.max(1) as f64 - 1.0) * 100.0;
+            println!(
+                    "heap in use from episode {n0} to {n1}: {:.1} -> {:.1} MB ({growth:+.1}%): what is live; RSS above it is memory the allocator keeps",
+                    h0.in_use_bytes as f64 / (1024.0 * 1024.0),
+                    h1.in_use_bytes as f64 / (1024.0 * 1024.0)
+                );
         }
         println!(
             "open fds from episode {n0} to {n1}: {} -> {}; sockets {} -> {}",
