@@ -25,7 +25,10 @@ What it simulates (pybullet, physics at ``1/240`` s, 24 substeps per 0.1 s contr
   segmentation mask (0 nothing, 1 table, 2 robot, 10 + i the i-th object);
 - ``sim/truth`` computed from pybullet state: poses and boxes from the bodies, ``held`` as
   contact with both fingers, ``resting_on`` from the contacts under an object, ``covered_by``
-  and the predicates from the bodies' geometry, with PROTOCOL.md's definitions.
+  and the predicates from the bodies' geometry, with PROTOCOL.md's definitions;
+  ``robot_contact_periods`` counts the control periods in which any robot link touched the
+  object (checked after every substep), and ``released_at_m`` is its box centre at the end
+  of the period in which the fingers stopped holding it.
 
 Kinematics. The arm joints of ``pybullet_data``'s panda.urdf have the same origins and axes as
 ``core/assets/panda.urdf`` (the embedded Panda the skill plans with); the hand is rotated
@@ -285,6 +288,10 @@ class _Obj:
     instance_id: int
     body: int
     mass_kg: float
+    #: Control periods since the reset in which a link or finger of the robot touched it.
+    robot_contact_periods: int = 0
+    #: Its box centre when the fingers last let go of it (None until then).
+    released_at_m: Optional[list[float]] = None
 
 
 class PybulletWorld(WorldServer):
@@ -483,7 +490,9 @@ class PybulletWorld(WorldServer):
     def execute(self, targets: list[m.ActionTarget]) -> int:
         self._check_table(targets)
         c = self.client
+        held = self._held_index()
         for t in targets:
+            touched: set[int] = set()
             start = list(self._arm_cmd)
             goal = list(t.q_rad)
             qd = [(g - s) / CONTROL_PERIOD_S for g, s in zip(goal, start, strict=True)]
@@ -501,6 +510,14 @@ class PybulletWorld(WorldServer):
                     self._gap_cmd = min(t.gripper_width_m, self._gap_cmd + step)
                 self._command(q, self._gap_cmd, qd)
                 pb.stepSimulation(physicsClientId=c)
+                touched.update(i for i, o in enumerate(self.objects) if self._robot_touches(o.body))
+            for i in touched:
+                self.objects[i].robot_contact_periods += 1
+            now = self._held_index()
+            if held is not None and now != held:
+                pos, _ = pb.getBasePositionAndOrientation(self.objects[held].body, physicsClientId=c)
+                self.objects[held].released_at_m = [float(x) for x in pos]
+            held = now
             self._arm_cmd = goal
             self.seq += 1
             self.time_s += CONTROL_PERIOD_S
@@ -924,6 +941,10 @@ class PybulletWorld(WorldServer):
             forces.append(sum(float(p[9]) for p in pts))
         return forces[0], forces[1]
 
+    def _robot_touches(self, body: int) -> bool:
+        """Whether any link or finger of the robot is in contact with the body now."""
+        return len(pb.getContactPoints(self.robot, body, physicsClientId=self.client)) > 0
+
     def _held_index(self) -> Optional[int]:
         """The object both fingers press on (the harder pressed one when several)."""
         best: Optional[tuple[float, int]] = None
@@ -1013,6 +1034,8 @@ class PybulletWorld(WorldServer):
                     resting_on=None if below is None else self.objects[below].spec.id,
                     held=i == held,
                     covered_by=None if cup is None else self.objects[cup].spec.id,
+                    robot_contact_periods=o.robot_contact_periods,
+                    released_at_m=o.released_at_m,
                 )
             )
         return out, held

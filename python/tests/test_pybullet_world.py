@@ -7,10 +7,12 @@ a free port:
   inside it, one beside it is not; a cup put over a block by `cover_blocks` covers it;
 - error replies naming the field: a bad SceneSpec size, an unknown object in a predicate,
   a cup too small for its block (and the scene is unchanged after them);
-- a grasp is physical: closing on nothing ends at zero width and holds nothing;
+- a grasp is physical: closing on nothing ends at zero width, holds nothing and touches
+  nothing (`robot_contact_periods` 0, no `released_at_m`);
 - `gam eval --external` of one restore_layout trial (oracle planner, sim-truth grounder,
   the embedded skill served by `gam serve skill`) against it: the trial is in the report
-  with at least one step completed, and the world it ran on says it is pybullet.
+  with at least one step completed, each completed step's object touched by the robot and
+  let go of where it rests, and the world it ran on says it is pybullet.
 
 Skipped when pybullet is not importable.
 """
@@ -156,6 +158,9 @@ def test_closing_on_nothing_holds_nothing(bridge: tuple[int, zenoh.Session, Worl
     assert reply.state.gripper_width_m < 0.002
     assert max(abs(a - b) for a, b in zip(reply.state.q_rad, q, strict=True)) < 0.01, "the arm holds its pose"
     assert world.truth([m.Held(object="red")]).values == [False]
+    # The fingers closed beside the block, not on it: the robot never touched it.
+    (red,) = world.truth().objects
+    assert (red.robot_contact_periods, red.released_at_m) == (0, None)
 
 
 def test_gam_eval_external_runs_a_trial_on_pybullet(
@@ -179,6 +184,15 @@ def test_gam_eval_external_runs_a_trial_on_pybullet(
     assert (episode["task"], episode["variant"], episode["trial"]) == ("restore_layout", "id", 0)
     completed = [s["id"] for s in episode["steps"] if s["completed"]]
     assert completed, f"no step completed on pybullet: {episode['steps']}"
+    # Each completed step's object was held and let go: the truth says the robot touched
+    # it and where the fingers let go of it, near where it rests now.
+    moved = {"restore_red": "red_block", "restore_blue": "blue_cylinder"}
+    by_id = {o.id: o for o in world.truth().objects}
+    for step in completed:
+        o = by_id[moved[step]]
+        assert o.robot_contact_periods is not None and o.robot_contact_periods > 0, (step, o)
+        assert o.released_at_m is not None, (step, o)
+        assert np.linalg.norm(np.array(o.released_at_m) - np.array(o.box_base.center_m)) < 0.05, (step, o)
     run = json.loads((out / "run.json").read_text())
     assert run["world"] == "external"
     # The episode ran on this world: its scene is there, and the world is pybullet.
