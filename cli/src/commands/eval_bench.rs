@@ -237,9 +237,10 @@ fn finished_in(out: &std::path::Path) -> usize {
 
 /// `gam bench soak`: the default suite again and again in one process (each round with
 /// fresh embedded worlds, skills and sessions, as `gam eval` makes them), sampling the
-/// process's resident memory, open file descriptors, sockets and threads every
-/// `sample_every` episodes; the growth from the first sample to the last (target: RSS
-/// under 10%), and every episode that ended in an error.
+/// process's resident memory, the allocator's heap, open file descriptors, sockets and
+/// threads every `sample_every` episodes and after each round; the growth from the first
+/// sample to the last (target: RSS under 10%), the highest sample, and every episode that
+/// ended in an error.
 #[allow(clippy::print_stdout)]
 pub fn bench_soak(args: BenchSoakArgs) -> Result<()> {
     use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
@@ -275,6 +276,7 @@ pub fn bench_soak(args: BenchSoakArgs) -> Result<()> {
     };
     let started = std::time::Instant::now();
     let mut errors = Vec::new();
+    let mut between: Vec<(usize, ProcessSample)> = Vec::new();
     let mut done = 0;
     let mut round = 0;
     let result = (|| -> Result<()> {
@@ -320,6 +322,10 @@ pub fn bench_soak(args: BenchSoakArgs) -> Result<()> {
                 pct(report.average.ood)
             );
             std::fs::remove_dir_all(&out).with_context(|| format!("removing {}", out.display()))?;
+            // Between rounds nothing is in flight and the round's components are closed:
+            // what the process holds then is what it keeps, the same moment in every round.
+            crate::memory::trim();
+            between.push((done, ProcessSample::now()));
             round += 1;
         }
         Ok(())
@@ -375,6 +381,23 @@ pub fn bench_soak(args: BenchSoakArgs) -> Result<()> {
             show(first.sockets.map(|v| v as u64)),
             show(last.sockets.map(|v| v as u64))
         );
+    }
+    println!("after each round (no episode in flight, its components closed, freed pages given back):");
+    println!("| episodes | RSS MB | heap in use MB | threads |");
+    println!("|---|---|---|---|");
+    for (n, s) in &between {
+        println!(
+            "| {n} | {} | {} | {} |",
+            s.rss_kb.map_or_else(|| "n/a".to_owned(), |kb| format!("{:.1}", kb as f64 / 1024.0)),
+            s.heap.map_or_else(|| "n/a".to_owned(), |h| mb(h.in_use_bytes)),
+            show(s.threads)
+        );
+    }
+    if let (Some((n0, Some(a))), Some((n1, Some(b)))) =
+        (between.first().map(|(n, s)| (n, s.rss_kb)), between.last().map(|(n, s)| (n, s.rss_kb)))
+    {
+        let growth = (b as f64 / a.max(1) as f64 - 1.0) * 100.0;
+        println!("RSS between rounds, after episode {n0} to after episode {n1}: {growth:+.1}%");
     }
     println!("steps that ended `internal` or `lost` (something broke): {}", errors.len());
     for e in errors.iter().take(20) {
