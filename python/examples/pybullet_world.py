@@ -491,6 +491,7 @@ class PybulletWorld(WorldServer):
         self._check_table(targets)
         c = self.client
         held = self._held_index()
+        index_of = {o.body: i for i, o in enumerate(self.objects)}
         for t in targets:
             touched: set[int] = set()
             start = list(self._arm_cmd)
@@ -510,7 +511,7 @@ class PybulletWorld(WorldServer):
                     self._gap_cmd = min(t.gripper_width_m, self._gap_cmd + step)
                 self._command(q, self._gap_cmd, qd)
                 pb.stepSimulation(physicsClientId=c)
-                touched.update(i for i, o in enumerate(self.objects) if self._robot_touches(o.body))
+                touched.update(index_of[b] for b in self._bodies_robot_touches() if b in index_of)
             for i in touched:
                 self.objects[i].robot_contact_periods += 1
             now = self._held_index()
@@ -941,9 +942,9 @@ class PybulletWorld(WorldServer):
             forces.append(sum(float(p[9]) for p in pts))
         return forces[0], forces[1]
 
-    def _robot_touches(self, body: int) -> bool:
-        """Whether any link or finger of the robot is in contact with the body now."""
-        return len(pb.getContactPoints(self.robot, body, physicsClientId=self.client)) > 0
+    def _bodies_robot_touches(self) -> set[int]:
+        """The bodies any link or finger of the robot is in contact with now (one query)."""
+        return {int(p[2]) for p in pb.getContactPoints(bodyA=self.robot, physicsClientId=self.client)}
 
     def _held_index(self) -> Optional[int]:
         """The object both fingers press on (the harder pressed one when several)."""

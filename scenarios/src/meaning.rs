@@ -403,8 +403,8 @@ mod tests {
         assert_eq!(check.achieved(&one_in, 0), Achieved::Yes, "the first object in");
         assert_eq!(check.achieved(&one_in, 1), Achieved::No, "the next attempt added none");
         assert_eq!(check.achieved(&[true, true, false], 1), Achieved::Yes);
-        // Iteration 2 after iteration 1 failed: its object is the first in the bin.
-        assert_eq!(check.achieved(&one_in, 0), Achieved::Yes);
+        // The rule does not see the iteration's index: iteration 2 after a failed
+        // iteration 1 is the `one_in, 0` case above, achieved.
         assert_eq!(check.achieved(&[true; 3], 2), Achieved::Yes);
         assert_eq!(check.achieved(&[true, true], 2), Achieved::No, "a missing value counts as false");
     }

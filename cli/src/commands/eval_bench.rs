@@ -337,13 +337,15 @@ pub fn bench_soak(args: BenchSoakArgs) -> Result<()> {
     let show = |v: Option<u64>| v.map_or_else(|| "n/a".to_owned(), |v| v.to_string());
     println!("soak: {done} episodes in {:.1} s, one process", started.elapsed().as_secs_f64());
     let mb = |b: u64| format!("{:.1}", b as f64 / (1024.0 * 1024.0));
+    let rss_mb = |s: &ProcessSample| s.rss_kb.map_or_else(|| "n/a".to_owned(), |kb| mb(kb * 1024));
+    let in_use_mb = |s: &ProcessSample| s.heap.map_or_else(|| "n/a".to_owned(), |h| mb(h.in_use_bytes));
     println!("| episodes | RSS MB | heap in use MB | heap from the system MB | open fds | sockets | threads |");
     println!("|---|---|---|---|---|---|---|");
     for (n, s) in &samples {
         println!(
             "| {n} | {} | {} | {} | {} | {} | {} |",
-            s.rss_kb.map_or_else(|| "n/a".to_owned(), |kb| format!("{:.1}", kb as f64 / 1024.0)),
-            s.heap.map_or_else(|| "n/a".to_owned(), |h| mb(h.in_use_bytes)),
+            rss_mb(s),
+            in_use_mb(s),
             s.heap.map_or_else(|| "n/a".to_owned(), |h| mb(h.system_bytes)),
             show(s.fds.map(|v| v as u64)),
             show(s.sockets.map(|v| v as u64)),
@@ -360,19 +362,16 @@ pub fn bench_soak(args: BenchSoakArgs) -> Result<()> {
                 samples.iter().filter_map(|(n, s)| s.rss_kb.map(|kb| (*n, kb))).max_by_key(|(_, kb)| *kb)
             {
                 let over = (kb_max as f64 / a.max(1) as f64 - 1.0) * 100.0;
-                println!(
-                    "highest RSS: {:.1} MB at episode {n_max}, {over:+.1}% over episode {n0}",
-                    kb_max as f64 / 1024.0
-                );
+                println!("highest RSS: {} MB at episode {n_max}, {over:+.1}% over episode {n0}", mb(kb_max * 1024));
             }
         }
         if let (Some(h0), Some(h1)) = (first.heap, last.heap) {
             let growth = (h1.in_use_bytes as f64 / h0.in_use_bytes.max(1) as f64 - 1.0) * 100.0;
             println!(
-                    "heap in use from episode {n0} to {n1}: {:.1} -> {:.1} MB ({growth:+.1}%): what is live; RSS above it is memory the allocator keeps",
-                    h0.in_use_bytes as f64 / (1024.0 * 1024.0),
-                    h1.in_use_bytes as f64 / (1024.0 * 1024.0)
-                );
+                "heap in use from episode {n0} to {n1}: {} -> {} MB ({growth:+.1}%): what is live; RSS above it is memory the allocator keeps",
+                mb(h0.in_use_bytes),
+                mb(h1.in_use_bytes)
+            );
         }
         println!(
             "open fds from episode {n0} to {n1}: {} -> {}; sockets {} -> {}",
@@ -386,12 +385,7 @@ pub fn bench_soak(args: BenchSoakArgs) -> Result<()> {
     println!("| episodes | RSS MB | heap in use MB | threads |");
     println!("|---|---|---|---|");
     for (n, s) in &between {
-        println!(
-            "| {n} | {} | {} | {} |",
-            s.rss_kb.map_or_else(|| "n/a".to_owned(), |kb| format!("{:.1}", kb as f64 / 1024.0)),
-            s.heap.map_or_else(|| "n/a".to_owned(), |h| mb(h.in_use_bytes)),
-            show(s.threads)
-        );
+        println!("| {n} | {} | {} | {} |", rss_mb(s), in_use_mb(s), show(s.threads));
     }
     if let (Some((n0, Some(a))), Some((n1, Some(b)))) =
         (between.first().map(|(n, s)| (n, s.rss_kb)), between.last().map(|(n, s)| (n, s.rss_kb)))
